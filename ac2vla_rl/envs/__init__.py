@@ -1,0 +1,38 @@
+"""Robosuite manipulation tasks as TorchRL environments.
+
+Importing this package sets ``MUJOCO_GL=egl`` when it is unset (before robosuite and MuJoCo are
+imported), so offscreen rendering works headless.
+
+Examples:
+    >>> from ac2vla_rl.envs import TASKS, make_env
+    >>> env = make_env("Lift", pixels=False)
+    >>> td = env.rollout(3)
+    >>> TASKS["Lift"].instruction
+    'lift the red cube'
+"""
+
+from ac2vla_rl.envs.rendering import ensure_gl_backend
+
+ensure_gl_backend()
+
+from ac2vla_rl.envs.robosuite_env import (  # noqa: E402
+    IMAGE_SIZE_RANGE,
+    PROPRIO_KEYS,
+    RobosuiteEnv,
+    RobosuiteWrapper,
+    make_env,
+)
+from ac2vla_rl.envs.tasks import PLACEMENTS, TASKS, TaskSpec, get_task, task_names  # noqa: E402
+
+__all__ = [
+    "IMAGE_SIZE_RANGE",
+    "PLACEMENTS",
+    "PROPRIO_KEYS",
+    "TASKS",
+    "RobosuiteEnv",
+    "RobosuiteWrapper",
+    "TaskSpec",
+    "get_task",
+    "make_env",
+    "task_names",
+]

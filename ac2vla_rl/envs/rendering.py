@@ -1,0 +1,61 @@
+"""Offscreen rendering set-up for robosuite: EGL by default, fast software-rendering settings.
+
+MuJoCo picks its OpenGL back end from ``MUJOCO_GL`` when it is first imported, so
+:func:`ensure_gl_backend` must run before ``robosuite``/``mujoco`` are imported; importing
+:mod:`ac2vla_rl.envs` does that (it only *sets a default*: a value you exported is kept).
+
+Measured on this project's 2-core machines (Mesa llvmpipe, Lift, 84 px): robosuite's default
+offscreen context renders about 35 frames/s; with multisampling off (``offsamples = 0``, then the
+context rebuilt) and reflections off it renders about 120 frames/s (``benchmarks/env_overhead.py``).
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["EGL_HELP", "apply_fast_render", "ensure_gl_backend"]
+
+EGL_HELP = (
+    "Offscreen rendering needs an EGL library (MUJOCO_GL=egl). On Debian/Ubuntu install it with "
+    "`apt-get install libegl1 libgl1-mesa-dri` (Mesa's software renderer works without a GPU), "
+    "or set MUJOCO_GL=osmesa with libosmesa6 installed, or pass pixels=False to run without "
+    "rendering."
+)
+
+
+def ensure_gl_backend(default: str = "egl") -> str:
+    """Set ``MUJOCO_GL`` (and PyOpenGL's platform to match) when unset; return the back end.
+
+    Examples:
+        >>> from ac2vla_rl.envs.rendering import ensure_gl_backend
+        >>> ensure_gl_backend() in ("egl", "osmesa", "glfw", "glx")
+        True
+    """
+    backend = os.environ.setdefault("MUJOCO_GL", default)
+    if backend in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    return backend
+
+
+def apply_fast_render(sim, *, multisampling: bool = False, reflections: bool = False) -> None:
+    """Make a robosuite ``MjSim``'s offscreen context cheap to render with software GL.
+
+    Turns multisampling off (``model.vis.quality.offsamples = 0``; the MuJoCo render context is
+    rebuilt so that it takes effect) and the reflection render flag off. Call it once after the
+    env is built; resets with ``hard_reset=False`` keep the settings.
+
+    Args:
+        sim: the robosuite ``MjSim`` (``env.sim``) whose offscreen context exists.
+        multisampling: keep MSAA on (robosuite's default is 4 samples).
+        reflections: keep reflections on.
+    """
+    import mujoco
+
+    ctx = sim._render_context_offscreen
+    if ctx is None:
+        raise RuntimeError("the simulation has no offscreen render context to configure")
+    if not multisampling:
+        sim.model.vis.quality.offsamples = 0
+        ctx.con.free()
+        ctx._set_mujoco_context_and_buffers()
+    ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if reflections else 0
