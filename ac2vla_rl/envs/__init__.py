@@ -20,6 +20,7 @@ from ac2vla_rl.envs.robosuite_env import (  # noqa: E402
     PROPRIO_KEYS,
     RobosuiteEnv,
     RobosuiteWrapper,
+    build_robosuite_env,
     make_env,
 )
 from ac2vla_rl.envs.tasks import PLACEMENTS, TASKS, TaskSpec, get_task, task_names  # noqa: E402
@@ -32,6 +33,7 @@ __all__ = [
     "RobosuiteEnv",
     "RobosuiteWrapper",
     "TaskSpec",
+    "build_robosuite_env",
     "get_task",
     "make_env",
     "task_names",

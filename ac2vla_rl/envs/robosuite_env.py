@@ -28,6 +28,7 @@ ensure_gl_backend()
 
 __all__ = [
     "IMAGE_SIZE_RANGE",
+    "build_robosuite_env",
     "PROPRIO_KEYS",
     "RobosuiteEnv",
     "RobosuiteWrapper",
@@ -84,7 +85,8 @@ class RobosuiteWrapper(_EnvWrapper):
         task: the registered task (name, id or :class:`TaskSpec`) the env runs; gives
             ``task_id``. Defaults to the registered task whose robosuite class matches ``env``.
         pixels: read the camera images (the env must have been built with camera observations).
-        camera: the camera read into ``pixels``.
+        camera: the camera read into ``pixels``; the task's camera (``TaskSpec.camera``) when
+            ``None``.
         wrist_camera: also read ``robot0_eye_in_hand`` into ``pixels_wrist``.
         horizon: truncation horizon in steps; defaults to the robosuite env's ``horizon``.
         terminate_on_success: end the episode (``terminated``) on the first success.
@@ -120,7 +122,7 @@ class RobosuiteWrapper(_EnvWrapper):
         *,
         task: str | int | TaskSpec | None = None,
         pixels: bool = True,
-        camera: str = "agentview",
+        camera: str | None = None,
         wrist_camera: bool = False,
         horizon: int | None = None,
         terminate_on_success: bool = True,
@@ -150,6 +152,8 @@ class RobosuiteWrapper(_EnvWrapper):
     def _build_env(self, env, **kwargs):
         _quiet_robosuite()
         self.task = self._resolve_task(env, self._task_arg)
+        if self.camera is None:
+            self.camera = self.task.camera
         self.horizon = int(self._horizon_arg if self._horizon_arg is not None else env.horizon)
         if self.horizon < 1:
             raise ValueError(f"horizon must be a positive number of steps, got {self.horizon}")
@@ -163,6 +167,7 @@ class RobosuiteWrapper(_EnvWrapper):
                     f"camera_names including {needed}; it has {cams}"
                 )
             if self.fast_render and getattr(env, "has_offscreen_renderer", False):
+                env.sim._render_context_offscreen.gl_ctx.make_current()
                 apply_fast_render(env.sim)
         return env
 
@@ -180,6 +185,8 @@ class RobosuiteWrapper(_EnvWrapper):
         )
 
     def _make_specs(self, env) -> None:
+        self._render_ctx = env.sim._render_context_offscreen if self.pixels else None
+        self._make_gl_current()
         obs = env.reset()
         low, high = env.action_spec
         self._action_shape = torch.Size([len(low)])
@@ -244,7 +251,16 @@ class RobosuiteWrapper(_EnvWrapper):
         return TensorDict(out, batch_size=(), device=self.device)
 
     # -- reset and step -------------------------------------------------------------------
+    def _make_gl_current(self) -> None:
+        # robosuite renders into whichever GL context is current: with several envs in one
+        # process (or after another env was freed) that is not this env's, and images come out
+        # garbled. Making ours current costs a few microseconds.
+        ctx = self._render_ctx
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._make_gl_current()
         with _numpy_global_seed(int(self._rng.integers(2**31 - 1))):
             obs = self._env.reset()
         self._elapsed = 0
@@ -269,6 +285,7 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get("action"))
+        self._make_gl_current()
         obs, reward, _, _ = self._env.step(action)
         self._elapsed += 1
         out = self._read_obs(obs)
@@ -443,45 +460,88 @@ class RobosuiteEnv(RobosuiteWrapper, metaclass=_RobosuiteEnvMeta):
         wrist_flag: bool,
         env_kwargs: dict[str, Any],
     ):
-        _quiet_robosuite()
-        import robosuite
-        from robosuite.controllers import load_composite_controller_config
-
-        cameras = ["agentview"] + ([WRIST_CAMERA] if wrist_flag else [])
-        make_kwargs: dict[str, Any] = dict(task_spec.env_kwargs)
-        if placement == "wide" and task_spec.wide_placement is not None:
-            make_kwargs["placement_initializer"] = task_spec.wide_placement(
-                np.array(task_spec.table_offset)
-            )
-        make_kwargs.update(
-            robots=robot,
-            controller_configs=load_composite_controller_config(controller="BASIC", robot=robot),
-            has_renderer=False,
-            has_offscreen_renderer=pixels_flag,
-            use_camera_obs=pixels_flag,
-            use_object_obs=True,
-            camera_names=cameras,
-            camera_heights=image_size,
-            camera_widths=image_size,
-            reward_shaping=reward_shaping,
-            control_freq=control_freq,
+        env = build_robosuite_env(
+            task_spec,
+            robot=robot,
+            image_size=image_size,
+            pixels=pixels_flag,
+            wrist_camera=wrist_flag,
+            placement=placement,
             horizon=self._horizon_arg,
-            ignore_done=True,
-            hard_reset=False,
+            control_freq=control_freq,
+            reward_shaping=reward_shaping,
+            env_kwargs=env_kwargs,
         )
-        make_kwargs.update(env_kwargs)
-        try:
-            env = robosuite.make(task_spec.env_name, **make_kwargs)
-        except Exception as err:  # noqa: BLE001 - re-raised with what to install
-            if pixels_flag and _looks_like_gl_error(err):
-                raise RuntimeError(f"{EGL_HELP} (robosuite said: {err!r})") from err
-            raise
         return super()._build_env(env)
 
     @staticmethod
     def instruction_of(task_id: int | torch.Tensor) -> str:
         """The instruction of a ``task_id`` (an int or a one-element tensor)."""
         return get_task(int(task_id)).instruction
+
+
+def build_robosuite_env(
+    task: str | int | TaskSpec,
+    *,
+    robot: str = "Panda",
+    image_size: int = 84,
+    pixels: bool = True,
+    wrist_camera: bool = False,
+    placement: str = "wide",
+    horizon: int | None = None,
+    control_freq: float = 20,
+    reward_shaping: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
+    model_seed: int = 0,
+):
+    """Build the raw robosuite env that :class:`RobosuiteEnv` wraps (same arguments).
+
+    Renders the task's camera (``TaskSpec.camera``), plus the wrist camera when asked. OSC_POSE arm controller (robosuite's ``BASIC`` composite controller), ``hard_reset=False``,
+    ``ignore_done=True``, the task's placement preset. robosuite draws some model properties when
+    it builds the scene (Lift's cube size, for one) from numpy's global RNG: they are drawn under
+    ``model_seed``, so every instance of a task is the same scene and ``set_seed`` alone fixes
+    the episodes, in any process. Fast rendering is *not* applied here
+    (see :func:`ac2vla_rl.envs.rendering.apply_fast_render`); the wrapper applies it.
+
+    Examples:
+        >>> from ac2vla_rl.envs.robosuite_env import build_robosuite_env
+        >>> raw = build_robosuite_env("Lift", pixels=False)
+        >>> raw.action_spec[0].shape
+        (7,)
+    """
+    spec = _validate_build_args(task, robot=robot, image_size=image_size, placement=placement)
+    _quiet_robosuite()
+    import robosuite
+    from robosuite.controllers import load_composite_controller_config
+
+    cameras = [spec.camera] + ([WRIST_CAMERA] if wrist_camera else [])
+    make_kwargs: dict[str, Any] = dict(spec.env_kwargs)
+    if placement == "wide" and spec.wide_placement is not None:
+        make_kwargs["placement_initializer"] = spec.wide_placement(np.array(spec.table_offset))
+    make_kwargs.update(
+        robots=robot,
+        controller_configs=load_composite_controller_config(controller="BASIC", robot=robot),
+        has_renderer=False,
+        has_offscreen_renderer=pixels,
+        use_camera_obs=pixels,
+        use_object_obs=True,
+        camera_names=cameras,
+        camera_heights=int(image_size),
+        camera_widths=int(image_size),
+        reward_shaping=reward_shaping,
+        control_freq=control_freq,
+        horizon=spec.horizon if horizon is None else int(horizon),
+        ignore_done=True,
+        hard_reset=False,
+    )
+    make_kwargs.update(env_kwargs or {})
+    try:
+        with _numpy_global_seed(model_seed):
+            return robosuite.make(spec.env_name, **make_kwargs)
+    except Exception as err:  # noqa: BLE001 - re-raised with what to install
+        if pixels and _looks_like_gl_error(err):
+            raise RuntimeError(f"{EGL_HELP} (robosuite said: {err!r})") from err
+        raise
 
 
 def _looks_like_gl_error(err: BaseException) -> bool:

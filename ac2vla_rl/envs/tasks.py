@@ -45,6 +45,8 @@ class TaskSpec:
         wide_placement: builds the ``placement_initializer`` of the ``"wide"`` preset for the
             task's table offset, or ``None`` when robosuite's own ranges are already wide.
         table_offset: the robosuite task's table centre (the placement samplers' reference).
+        camera: the robosuite camera rendered into ``pixels`` (``agentview`` for the tabletop
+            tasks; Door's agentview barely shows the door, so it uses ``sideview``).
     """
 
     name: str
@@ -55,6 +57,7 @@ class TaskSpec:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     wide_placement: Callable[[np.ndarray], Any] | None = None
     table_offset: tuple[float, float, float] = (0.0, 0.0, 0.8)
+    camera: str = "agentview"
 
 
 def _cube_sampler(x: float, y: float, z_offset: float = 0.01) -> Callable[[np.ndarray], Any]:
@@ -133,6 +136,7 @@ TASKS: dict[str, TaskSpec] = {
             env_kwargs={"use_latch": False},
             wide_placement=_door_sampler,
             table_offset=(-0.2, -0.35, 0.8),
+            camera="sideview",
         ),
     )
 }
