@@ -1,0 +1,180 @@
+"""RobosuiteEnv costs, measured side by side in one run.
+
+Prints three ratios (medians over interleaved repeats):
+
+1. wrapper overhead: per-step time of ``RobosuiteEnv.step`` against the raw robosuite env's
+   ``step`` on the same task, seed, render settings and actions (target: <= 3%);
+2. rendering: offscreen frames/s with the fast settings (no multisampling, no reflections)
+   against robosuite's defaults, at the same image size (target: >= 3x);
+3. collection: frames/s of a ``MultiSyncCollector`` over two env processes against one
+   (target: >= 1.7x).
+
+Usage::
+
+    python benchmarks/env_overhead.py                 # Lift, 84 px
+    python benchmarks/env_overhead.py --task Door --steps 100 --repeats 7
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from functools import partial
+
+import torch
+
+
+def _median_ratio(a: list[float], b: list[float]) -> float:
+    return statistics.median(x / y for x, y in zip(a, b, strict=True))
+
+
+def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed: int) -> None:
+    from ac2vla_rl.envs import RobosuiteEnv, build_robosuite_env
+    from ac2vla_rl.envs.rendering import apply_fast_render
+    from ac2vla_rl.envs.robosuite_env import _numpy_global_seed
+
+    raw = build_robosuite_env(task, image_size=image_size)
+    raw.sim._render_context_offscreen.gl_ctx.make_current()
+    apply_fast_render(raw.sim)
+    env = RobosuiteEnv(task, image_size=image_size)
+    actions = torch.rand(steps, 7, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+    actions_np = actions.double().numpy()
+    raw_ctx = raw.sim._render_context_offscreen.gl_ctx
+
+    def run_raw(episode_seed: int) -> float:
+        raw_ctx.make_current()  # several envs share this process: render into raw's context
+        with _numpy_global_seed(episode_seed):
+            raw.reset()
+        t0 = time.perf_counter()
+        for a in actions_np:
+            raw_ctx.make_current()
+            raw.step(a)
+        return (time.perf_counter() - t0) / steps
+
+    def run_wrapped(episode_seed: int) -> float:
+        env.set_seed(episode_seed)
+        td = env.reset()
+        t0 = time.perf_counter()
+        for a in actions:
+            td = env.step(td.set("action", a)).get("next")
+        return (time.perf_counter() - t0) / steps
+
+    raw_times, env_times = [], []
+    run_raw(seed), run_wrapped(seed)  # warm-up
+    for r in range(repeats):
+        # alternate which runs first, so drifts in machine load hit both alike
+        order = [run_raw, run_wrapped] if r % 2 == 0 else [run_wrapped, run_raw]
+        out = {fn: fn(seed + r) for fn in order}
+        raw_times.append(out[run_raw])
+        env_times.append(out[run_wrapped])
+    ratio = _median_ratio(env_times, raw_times)
+    print(
+        f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats: "
+        f"raw robosuite {statistics.median(raw_times) * 1e3:.2f} ms/step, "
+        f"RobosuiteEnv {statistics.median(env_times) * 1e3:.2f} ms/step, "
+        f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +3%)"
+    )
+    env.close()
+    raw.close()
+
+
+def render_speed(task: str, image_size: int, frames: int, repeats: int) -> None:
+    from ac2vla_rl.envs import build_robosuite_env, get_task
+    from ac2vla_rl.envs.rendering import apply_fast_render
+
+    camera = get_task(task).camera
+    default = build_robosuite_env(task, image_size=image_size)
+    fast = build_robosuite_env(task, image_size=image_size)
+    fast.sim._render_context_offscreen.gl_ctx.make_current()
+    apply_fast_render(fast.sim)
+
+    def fps(env) -> float:
+        ctx = env.sim._render_context_offscreen.gl_ctx
+        ctx.make_current()
+        env.sim.render(image_size, image_size, camera_name=camera)
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            env.sim.render(image_size, image_size, camera_name=camera)
+        return frames / (time.perf_counter() - t0)
+
+    fast_fps, default_fps = [], []
+    for r in range(repeats):
+        pair = (fast, default) if r % 2 == 0 else (default, fast)
+        out = {id(e): fps(e) for e in pair}
+        fast_fps.append(out[id(fast)])
+        default_fps.append(out[id(default)])
+    print(
+        f"[render] {task} {image_size}px, {frames} frames x {repeats} repeats: "
+        f"robosuite default {statistics.median(default_fps):.1f} frames/s, "
+        f"fast {statistics.median(fast_fps):.1f} frames/s, "
+        f"ratio {_median_ratio(fast_fps, default_fps):.2f}x (target >= 3x)"
+    )
+    default.close()
+    fast.close()
+
+
+def collector_speed(task: str, image_size: int, frames: int, repeats: int) -> None:
+    from torchrl.collectors import MultiSyncCollector
+
+    from ac2vla_rl.envs import RobosuiteEnv
+
+    make = partial(RobosuiteEnv, task, image_size=image_size)
+    frames_per_batch = 50
+
+    def fps(workers: int) -> float:
+        collector = MultiSyncCollector(
+            [make] * workers,
+            policy=None,  # random actions from the action spec
+            frames_per_batch=frames_per_batch * workers,
+            total_frames=-1,  # workers start with "spawn", TorchRL's default
+        )
+        try:
+            it = iter(collector)
+            next(it)  # start-up and warm-up
+            t0 = time.perf_counter()
+            n = 0
+            while n < frames * workers:
+                n += next(it).numel()
+            return n / (time.perf_counter() - t0)
+        finally:
+            collector.shutdown()
+
+    one, two = [], []
+    for r in range(repeats):
+        order = (1, 2) if r % 2 == 0 else (2, 1)
+        out = {w: fps(w) for w in order}
+        one.append(out[1])
+        two.append(out[2])
+    print(
+        f"[collect] {task} {image_size}px, MultiSyncCollector, random policy, {repeats} repeats: "
+        f"1 env process {statistics.median(one):.1f} frames/s, "
+        f"2 env processes {statistics.median(two):.1f} frames/s, "
+        f"ratio {_median_ratio(two, one):.2f}x (target >= 1.7x)"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="Lift")
+    parser.add_argument("--image-size", type=int, default=84)
+    parser.add_argument("--steps", type=int, default=100, help="steps per timed block")
+    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--collect-frames", type=int, default=300, help="frames per worker")
+    parser.add_argument("--collect-repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--skip", nargs="*", default=[], choices=["step", "render", "collect"], help="parts to skip"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    if "step" not in args.skip:
+        wrapper_overhead(args.task, args.image_size, args.steps, args.repeats, args.seed)
+    if "render" not in args.skip:
+        render_speed(args.task, args.image_size, args.steps, args.repeats)
+    if "collect" not in args.skip:
+        collector_speed(args.task, args.image_size, args.collect_frames, args.collect_repeats)
+
+
+if __name__ == "__main__":
+    main()
