@@ -215,6 +215,7 @@ def test_with_step_counter_never_adds_a_second_counter():
     assert isinstance(t, Compose) and isinstance(t[0], StepCounter)
     env = TransformedEnv(base, StepCounter(max_steps=10))
     assert find_step_counter(env) is env.transform
+    assert find_step_counter(env, "other_count") is None
     t = ActionContextTransform.with_step_counter(env)
     assert isinstance(t, ActionContextTransform)
     with pytest.raises(ValueError, match="existing StepCounter"):
@@ -234,7 +235,9 @@ def test_check_env_specs_single_batched_serial_and_compose():
         context_env(VectorActionEnv(3, action_shape=(2,))),
         context_env(VectorActionEnv([1, 3], action_shape=(2,), batch_size=[2])),
         # serial of transformed
-        SerialEnv(2, [functools.partial(make_vector_env, n, context=True) for n in (2, 3)]),
+        SerialEnv(
+            2, [functools.partial(make_vector_env, n, context=True, cache=(2, 2)) for n in (2, 3)]
+        ),
         # transformed serial
         context_env(TransformedEnv(SerialEnv(2, functools.partial(make_vector_env, 3)))),
         # inside a Compose with both transforms
@@ -289,7 +292,7 @@ def test_forward_without_env_reproduces_rollout_context():
     env = context_env(VectorActionEnv([2, 3, 5], action_shape=(2,), batch_size=[3]))
     r = env.rollout(12, break_when_any_done=False)
     stripped = r.exclude(*CTX_KEYS)
-    out = ActionContextTransform()(stripped)
+    out = ActionContextTransform(time_dim=-1)(stripped)
     for key in CTX_KEYS:
         torch.testing.assert_close(out[key], r[key])
 
@@ -298,24 +301,51 @@ def test_forward_without_history_needs_stored_values():
     td = TensorDict({"action": torch.ones(2, 3), "step_count": torch.tensor([[1], [2]])}, [2])
     with pytest.raises(KeyError, match="history outside"):
         ActionContextTransform()(td)
+    # time_dim=-1: position 1 follows position 0, but a(-1) of position 0 is unknown
+    with pytest.raises(KeyError, match="history outside"):
+        ActionContextTransform(time_dim=-1)(td.clone())
+    td["prev_action"] = torch.full((2, 3), 5.0)
+    td["action_delta"] = torch.full((2, 3), 7.0)
+    out = ActionContextTransform(time_dim=-1)(td.clone())
+    # t=0 (step 1): prev_action is stored, the delta is zero (a single action exists)
+    # t=1 (step 2): a(t-1) comes from the window, a(t-2) is unknown -> stored delta
+    assert out["prev_action"].tolist() == [[5.0] * 3, [1.0] * 3]
+    assert out["action_delta"].tolist() == [[0.0] * 3, [7.0] * 3]
+    torch.testing.assert_close(out["action_delta_norm"], torch.tensor([[0.0], [7.0 * 3**0.5]]))
 
 
 def test_replay_buffer_with_context_transform_on_sampled_data():
     env = context_env(VectorActionEnv([2, 4], action_shape=(3,), batch_size=[2]))
     r = env.rollout(8, break_when_any_done=False).reshape(-1)
     rb = ReplayBuffer(
-        storage=LazyTensorStorage(64), transform=ActionContextTransform(), batch_size=5
+        storage=LazyTensorStorage(64), transform=ActionContextTransform(), batch_size=6
     )
     rb.extend(r)
-    sample = rb.sample()
-    assert sample.batch_size == (5,)
-    # random transitions: the stored context is kept (history is not in the sample)
-    idx = sample["index"] if "index" in sample.keys() else None
-    if idx is not None:
-        for key in CTX_KEYS:
-            torch.testing.assert_close(sample[key], r[key][idx])
+    sample, info = rb.sample(return_info=True)
+    assert sample.batch_size == (6,)
+    # random transitions: history is not in the sample, so the stored context is kept
+    idx = torch.as_tensor(info["index"])
     for key in CTX_KEYS:
-        assert key in sample.keys()
+        torch.testing.assert_close(sample[key], r[key][idx])
+    # stored trajectories stripped of the context get it back from the transform
+    rb2 = ReplayBuffer(storage=LazyTensorStorage(4), transform=ActionContextTransform(time_dim=-1))
+    full = env.rollout(8, break_when_any_done=False)
+    rb2.extend(full.exclude(*CTX_KEYS).unsqueeze(0))  # one stored item of shape [2, 8]
+    out = rb2.sample(2)
+    assert out.batch_size == (2, 2, 8)
+    for i in range(2):
+        for key in CTX_KEYS:
+            torch.testing.assert_close(out[i][key], full[key])
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    from ac2vla_rl.transforms import action_context, cognition_cache
+
+    for module in (action_context, cognition_cache):
+        failed, attempted = doctest.testmod(module)
+        assert attempted > 0 and failed == 0, module.__name__
 
 
 def test_cache_transform_in_replay_buffer_and_without_env():
@@ -354,7 +384,7 @@ def test_property_context_matches_reference_for_any_shape_and_reset_pattern(
     assert_context_correct(r)
     assert_zero_at_starts(r)
     # offline recomputation agrees with the env
-    out = ActionContextTransform()(r.exclude(*CTX_KEYS))
+    out = ActionContextTransform(time_dim=-1)(r.exclude(*CTX_KEYS))
     for key in CTX_KEYS:
         torch.testing.assert_close(out[key], r[key])
 
@@ -529,6 +559,7 @@ def test_cache_running_hit_rate_statistics_are_plain_numbers():
     assert cache_t.running_hit_rate == pytest.approx(hits / reqs)
     # no tensor state is held by the transform
     assert not any(isinstance(v, torch.Tensor) for v in vars(cache_t).values())
+    assert list(cache_t.buffers()) == [] and list(cache_t.parameters()) == []
     last = r["next"][..., -1]
     rate = cache_t.hit_rate(last)
     assert rate.shape == (2, 1)

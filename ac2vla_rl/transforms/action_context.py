@@ -68,7 +68,9 @@ def _iter_transforms(transform: Transform):
         yield transform
 
 
-def find_step_counter(env: EnvBase | None) -> StepCounter | None:
+def find_step_counter(
+    env: EnvBase | None, step_count_key: NestedKey | None = None
+) -> StepCounter | None:
     """Returns the first :class:`~torchrl.envs.transforms.StepCounter` found in ``env``'s chain.
 
     The search walks nested :class:`~torchrl.envs.TransformedEnv` instances
@@ -79,13 +81,17 @@ def find_step_counter(env: EnvBase | None) -> StepCounter | None:
 
     Args:
         env (EnvBase or None): the environment to inspect.
+        step_count_key (NestedKey, optional): if given, only a counter writing
+            this key is returned.
 
     Returns:
         the :class:`~torchrl.envs.transforms.StepCounter` instance, or ``None``.
     """
     while isinstance(env, TransformedEnv):
         for t in _iter_transforms(env.transform):
-            if isinstance(t, StepCounter):
+            if isinstance(t, StepCounter) and (
+                step_count_key is None or unravel_key(step_count_key) in t.step_count_keys
+            ):
                 return t
         env = env.base_env
     return None
@@ -105,7 +111,7 @@ def has_step_count(env: EnvBase | None, step_count_key: NestedKey = STEP_COUNT_K
     """
     if env is None:
         return False
-    if find_step_counter(env) is not None:
+    if find_step_counter(env, step_count_key) is not None:
         return True
     key = unravel_key(step_count_key)
     obs_keys = env.full_observation_spec.keys(True, True)
@@ -201,10 +207,10 @@ class ActionContextTransform(LastAction):
             Defaults to ``"step_count"``.
         reset_key (NestedKey, optional): the partial-reset entry, inferred from
             the parent env when it has a single one (see ``LastAction``).
-
-    Without an environment (e.g. as a replay-buffer transform), :meth:`forward`
-    recomputes the three entries from ``action`` along the last batch dim,
-    taken as time; see :meth:`forward`.
+        time_dim (int, optional): only used without an environment
+            (:meth:`forward`, e.g. as a replay-buffer transform): the batch dim
+            holding time in the data, or ``None`` (default) for independent
+            transitions. See :meth:`forward`.
 
     Examples:
         >>> import torch
@@ -233,6 +239,7 @@ class ActionContextTransform(LastAction):
         action_delta_norm_key: NestedKey = ACTION_DELTA_NORM_KEY,
         step_count_key: NestedKey = STEP_COUNT_KEY,
         reset_key: NestedKey | None = None,
+        time_dim: int | None = None,
     ) -> None:
         super().__init__(
             in_keys=[action_key], out_keys=[prev_action_key], default="zeros", reset_key=reset_key
@@ -240,6 +247,7 @@ class ActionContextTransform(LastAction):
         self.action_delta_key = unravel_key(action_delta_key)
         self.action_delta_norm_key = unravel_key(action_delta_norm_key)
         self.step_count_key = unravel_key(step_count_key)
+        self.time_dim = time_dim
 
     # ------------------------------------------------------------------ keys
     @property
@@ -419,20 +427,25 @@ class ActionContextTransform(LastAction):
 
     # ----------------------------------------------------------- no parent
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Recomputes the context entries of stored data (replay buffers, datasets).
+        """Fills the context entries of stored data (replay buffers, datasets).
 
-        The last batch dimension of ``tensordict`` is taken as time (a
-        tensordict without batch dims is a single step). For each position
-        ``t`` it uses ``action`` and ``step_count`` (required), plus
-        ``("collector", "traj_ids")`` if present, to find ``a(t-1)`` and
-        ``a(t-2)`` of the same episode *inside the given window* (consecutive
-        positions of the same trajectory with ``step_count`` increasing by 1).
-        Episode starts (``step_count == 0``) get zeros, as in the env. Where the
-        needed history lies outside the window (e.g. randomly sampled
-        transitions), the stored ``prev_action`` / ``action_delta`` entries are
-        kept; if they are missing there, a ``KeyError`` is raised.
-        ``action_delta_norm`` is always recomputed from ``action_delta``.
-        Only root entries are processed (``"next"`` is left untouched).
+        Uses ``action`` and ``step_count`` (required). Episode starts
+        (``step_count == 0``) get zeros, as in the env.
+
+        * ``time_dim=None`` (default): every element is an independent
+          transition (e.g. randomly sampled from a replay buffer). Apart from
+          episode starts, the stored ``prev_action`` / ``action_delta`` are kept;
+          a ``KeyError`` is raised if they are needed but missing.
+        * ``time_dim=d``: batch dim ``d`` is time (contiguous trajectory
+          segments, e.g. rollouts or ``SliceSampler`` samples reshaped to
+          ``[num_slices, slice_len]``). ``a(t-1)`` / ``a(t-2)`` are taken from the
+          window where position ``t-1`` is the previous step of the same episode:
+          ``step_count`` increases by one and, if present,
+          ``("collector", "traj_ids")`` is unchanged. Where the needed history
+          lies outside the window, stored values are kept as above.
+
+        ``action_delta_norm`` is always recomputed from ``action_delta``. Only
+        root entries are processed (``"next"`` is left untouched).
 
         Examples:
             >>> import torch
@@ -443,7 +456,7 @@ class ActionContextTransform(LastAction):
             ...      "step_count": torch.tensor([[0], [1], [2], [0]])},
             ...     batch_size=[4],
             ... )
-            >>> td = ActionContextTransform()(td)
+            >>> td = ActionContextTransform(time_dim=-1)(td)
             >>> td["prev_action"].squeeze(-1)
             tensor([0., 1., 3., 0.])
             >>> td["action_delta"].squeeze(-1)
@@ -456,56 +469,42 @@ class ActionContextTransform(LastAction):
         if step_count is None:
             raise KeyError(_NO_STEP_COUNT.format(cls=type(self).__name__, key=self.step_count_key))
         batch_shape = tensordict.batch_size
-        feature_ndim = action.ndim - len(batch_shape)
-        tdim = len(batch_shape) - 1
         sc = step_count.reshape(*batch_shape, -1)[..., 0]
-        # link[t]: position t-1 holds the previous step of the same episode
+        # link[t]: position t-1 (along time) holds the previous step of the same episode
         link = torch.zeros(batch_shape, dtype=torch.bool, device=action.device)
-        if batch_shape[-1] > 1:
-            cont = (
-                sc.narrow(tdim, 1, batch_shape[-1] - 1)
-                == sc.narrow(tdim, 0, batch_shape[-1] - 1) + 1
-            )
+        link2 = link.clone()  # ... and t-2 the one before
+        a1 = a2 = torch.zeros_like(action)
+        if self.time_dim is not None:
+            if not -len(batch_shape) <= self.time_dim < len(batch_shape):
+                raise ValueError(
+                    f"time_dim={self.time_dim} is not a batch dim of a tensordict with "
+                    f"batch_size={batch_shape}."
+                )
+            tdim = self.time_dim % len(batch_shape)
+            length = batch_shape[tdim]
+
+            def shift(x: torch.Tensor, fill: bool | int = 0) -> torch.Tensor:
+                out = torch.full_like(x, fill)
+                if length > 1:
+                    out.narrow(tdim, 1, length - 1).copy_(x.narrow(tdim, 0, length - 1))
+                return out
+
+            link = (sc == shift(sc, -2) + 1) & (shift(torch.ones_like(link), False))
             traj = tensordict.get(_TRAJ_IDS_KEY, default=None)
             if traj is not None:
                 traj = traj.reshape(*batch_shape, -1)[..., 0]
-                cont &= traj.narrow(tdim, 1, batch_shape[-1] - 1) == traj.narrow(
-                    tdim, 0, batch_shape[-1] - 1
-                )
-            link.narrow(tdim, 1, batch_shape[-1] - 1).copy_(cont)
-        link2 = link.clone()
-        link2.narrow(tdim, 0, 1).fill_(False)
-        if batch_shape[-1] > 1:
-            link2.narrow(tdim, 1, batch_shape[-1] - 1).logical_and_(
-                link.narrow(tdim, 0, batch_shape[-1] - 1)
-            )
-
-        def shift(x: torch.Tensor) -> torch.Tensor:
-            out = torch.zeros_like(x)
-            if x.shape[tdim] > 1:
-                out.narrow(tdim, 1, x.shape[tdim] - 1).copy_(x.narrow(tdim, 0, x.shape[tdim] - 1))
-            return out
-
-        start = sc <= 0
-        a1 = shift(action)
-        prev = torch.where(expand_as_right(link, action), a1, torch.zeros_like(action))
-        need = ~start & ~link
-        prev = self._fill_from_stored(tensordict, self.prev_action_key, prev, need)
+                link &= traj == shift(traj)
+            link2 = link & shift(link, False)
+            a1 = shift(action)
+            a2 = shift(a1)
+        zeros = torch.zeros_like(action)
+        prev = torch.where(expand_as_right(link, action), a1, zeros)
+        prev = self._fill_from_stored(tensordict, self.prev_action_key, prev, (sc > 0) & ~link)
         dtype = _delta_dtype(action.dtype)
-        delta_in_window = a1.to(dtype) - shift(a1).to(dtype)
-        delta = torch.where(
-            expand_as_right(link2, delta_in_window),
-            delta_in_window,
-            torch.zeros_like(delta_in_window),
-        )
-        need = (sc >= 2) & ~link2
-        delta = self._fill_from_stored(tensordict, self.action_delta_key, delta, need)
-        # the feature dims are those after the batch dims
-        norm = torch.linalg.vector_norm(
-            delta.reshape(*batch_shape, -1) if feature_ndim else delta.unsqueeze(-1),
-            dim=-1,
-            keepdim=True,
-        )
+        delta = a1.to(dtype) - a2.to(dtype)
+        delta = torch.where(expand_as_right(link2, delta), delta, torch.zeros_like(delta))
+        delta = self._fill_from_stored(tensordict, self.action_delta_key, delta, (sc >= 2) & ~link2)
+        norm = torch.linalg.vector_norm(delta.reshape(*batch_shape, -1), dim=-1, keepdim=True)
         tensordict.set(self.prev_action_key, prev)
         tensordict.set(self.action_delta_key, delta)
         tensordict.set(self.action_delta_norm_key, norm)
