@@ -42,9 +42,23 @@ PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 WRIST_CAMERA = "robot0_eye_in_hand"
 
 
+def _below_error(record: logging.LogRecord) -> bool:
+    return record.levelno >= logging.ERROR
+
+
 def _quiet_robosuite() -> None:
-    """robosuite logs a warning per unused controller part on every env build: keep errors only."""
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+    """Keep robosuite's errors, drop its info and warnings.
+
+    robosuite logs a warning per unused controller part on every env build, and warnings about
+    optional packages (robosuite_models, mink) and private macro files on import. A filter on
+    its logger (robosuite resets the logger's *level* when imported; filters stay).
+    """
+    logger = logging.getLogger("robosuite_logs")
+    if _below_error not in logger.filters:
+        logger.addFilter(_below_error)
+
+
+_quiet_robosuite()
 
 
 @contextlib.contextmanager
