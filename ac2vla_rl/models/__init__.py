@@ -1,0 +1,58 @@
+"""The dense VLA and its parts, one concept per module (nanoGPT style).
+
+- :mod:`~ac2vla_rl.models.config`: :class:`VLAConfig`, the documented defaults and their cost;
+- :mod:`~ac2vla_rl.models.vision`: :class:`VisionEncoder` (patch tokens, 2-D position embeddings);
+- :mod:`~ac2vla_rl.models.text`: :class:`TextEmbedder`, :func:`embed_instructions`;
+- :mod:`~ac2vla_rl.models.rope`: :func:`rope_angles`, :func:`apply_rope`, :func:`default_positions`;
+- :mod:`~ac2vla_rl.models.backbone`: :class:`Block`, :class:`Backbone`;
+- :mod:`~ac2vla_rl.models.action_head`: :class:`DiT`, :class:`DiffusionActionHead`;
+- :mod:`~ac2vla_rl.models.ensemble`: :class:`AdaptiveEnsembler`;
+- :mod:`~ac2vla_rl.models.vla`: :class:`DenseVLA`;
+- :mod:`~ac2vla_rl.models.flops`: analytic and measured FLOPs per dense step.
+
+Examples:
+    >>> from ac2vla_rl.models import DenseVLA, VLAConfig, dense_step_flops
+    >>> cfg = VLAConfig()
+    >>> split = dense_step_flops(cfg)
+    >>> split["backbone"] / split["total"] > 0.85
+    True
+"""
+
+from ac2vla_rl.models.action_head import DiffusionActionHead, DiT
+from ac2vla_rl.models.backbone import Backbone, Block
+from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.ensemble import AdaptiveEnsembler
+from ac2vla_rl.models.flops import (
+    backbone_flops,
+    dense_step_flops,
+    head_flops,
+    measure_flops,
+    vision_flops,
+)
+from ac2vla_rl.models.rope import RopeAngles, apply_rope, default_positions, rope_angles
+from ac2vla_rl.models.text import TextEmbedder, embed_instructions
+from ac2vla_rl.models.vision import VisionEncoder
+from ac2vla_rl.models.vla import DenseVLA, registered_instructions
+
+__all__ = [
+    "AdaptiveEnsembler",
+    "Backbone",
+    "Block",
+    "DenseVLA",
+    "DiT",
+    "DiffusionActionHead",
+    "RopeAngles",
+    "TextEmbedder",
+    "VLAConfig",
+    "VisionEncoder",
+    "apply_rope",
+    "backbone_flops",
+    "default_positions",
+    "dense_step_flops",
+    "embed_instructions",
+    "head_flops",
+    "measure_flops",
+    "registered_instructions",
+    "rope_angles",
+    "vision_flops",
+]

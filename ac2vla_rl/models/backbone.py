@@ -1,0 +1,155 @@
+"""The backbone: pre-norm transformer blocks with RoPE and ``scaled_dot_product_attention``.
+
+Each :class:`Block` is its own module and its own call, pure and batch-independent: sample ``b``
+of ``Block(h, angles, mask)`` depends only on ``h[b]``, ``angles[b]`` and ``mask[b]``, so a router
+can gate a layer per sample (``h + alpha * (F(h) - h)``) or run a sub-batch through it
+(``block(h[idx], angles.index(idx), mask[idx])``). Not ``nn.TransformerEncoder``: its fused
+fast path is invisible to ``FlopCounterMode``.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models import Backbone, VLAConfig
+    >>> from ac2vla_rl.models.rope import default_positions
+    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2)
+    >>> bb = Backbone(cfg)
+    >>> h = bb(torch.randn(3, 10, 32), default_positions(6, 2))
+    >>> h.shape
+    torch.Size([3, 10, 32])
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.rope import RopeAngles, apply_rope, rope_angles
+
+__all__ = ["Attention", "Backbone", "Block", "MLP"]
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention with RoPE on ``q``/``k`` and an optional key-padding mask."""
+
+    def __init__(self, d: int, n_heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.n_heads = n_heads
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.dropout = dropout
+
+    def forward(
+        self, x: torch.Tensor, angles: RopeAngles | None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        b, s, d = x.shape
+        q, k, v = self.qkv(x).view(b, s, 3, self.n_heads, d // self.n_heads).unbind(2)
+        q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, S, Dh]
+        if angles is not None:
+            q, k = apply_rope(q, angles), apply_rope(k, angles)
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.proj(y.transpose(1, 2).reshape(b, s, d))
+
+
+class MLP(nn.Module):
+    """``Linear(d, r d) -> GELU -> Linear(r d, d)``."""
+
+    def __init__(self, d: int, hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.fc = nn.Linear(d, hidden)
+        self.out = nn.Linear(hidden, d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.out(F.gelu(self.fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-norm block: ``h + Attn(LN(h))`` then ``h + MLP(LN(h))``.
+
+    ``forward(h, positions, mask)``: ``h`` ``[B, S, d]``; ``positions`` integer ``[B, S]`` /
+    ``[S]`` or precomputed :class:`~ac2vla_rl.models.rope.RopeAngles` (the backbone computes
+    them once for all blocks); ``mask`` bool ``[B, S]``, True for tokens that may be attended to
+    (``None``: all).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.backbone import Block
+        >>> blk = Block(16, 2)
+        >>> blk(torch.randn(2, 5, 16), torch.arange(5)).shape
+        torch.Size([2, 5, 16])
+    """
+
+    def __init__(
+        self,
+        d: int,
+        n_heads: int,
+        mlp_ratio: int = 4,
+        dropout: float = 0.0,
+        rope_base: float = 10000.0,
+    ):
+        super().__init__()
+        self.head_dim = d // n_heads
+        self.rope_base = rope_base
+        self.ln1 = nn.LayerNorm(d)
+        self.attn = Attention(d, n_heads, dropout)
+        self.ln2 = nn.LayerNorm(d)
+        self.mlp = MLP(d, mlp_ratio * d, dropout)
+
+    def forward(
+        self,
+        h: torch.Tensor,
+        positions: torch.Tensor | RopeAngles | None,
+        mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        angles = positions
+        if isinstance(positions, torch.Tensor):
+            angles = rope_angles(positions, self.head_dim, self.rope_base, h.dtype)
+        h = h + self.attn(self.ln1(h), angles, mask)
+        return h + self.mlp(self.ln2(h))
+
+
+class Backbone(nn.Module):
+    """``L`` :class:`Block` s and a final LayerNorm.
+
+    ``forward(tokens, positions, key_padding_mask=None)`` returns the final-norm hidden states
+    ``[B, S, d]``. The blocks are in ``self.blocks`` (an ``nn.ModuleList``) and
+    :meth:`rope` gives the shared angles, for callers that run the blocks themselves.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models import Backbone, VLAConfig
+        >>> bb = Backbone(VLAConfig(d_model=16, n_heads=2, n_layers=3))
+        >>> len(bb.blocks), bb(torch.randn(1, 4, 16), torch.arange(4)).shape
+        (3, torch.Size([1, 4, 16]))
+    """
+
+    def __init__(self, config: VLAConfig):
+        super().__init__()
+        self.config = config
+        self.blocks = nn.ModuleList(
+            Block(
+                config.d_model, config.n_heads, config.mlp_ratio, config.dropout, config.rope_base
+            )
+            for _ in range(config.n_layers)
+        )
+        self.ln_f = nn.LayerNorm(config.d_model)
+
+    def rope(self, positions: torch.Tensor, dtype: torch.dtype = torch.float32) -> RopeAngles:
+        """RoPE angles for ``positions`` ``[B, S]`` or ``[S]``, shared by all blocks."""
+        return rope_angles(positions, self.config.head_dim, self.config.rope_base, dtype)
+
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        positions: torch.Tensor,
+        key_padding_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        angles = self.rope(positions, tokens.dtype)
+        h = tokens
+        for block in self.blocks:
+            h = block(h, angles, key_padding_mask)
+        return self.ln_f(h)

@@ -1,0 +1,118 @@
+"""FLOPs of a dense step: an analytic estimate (nanoGPT style) and a ``FlopCounterMode`` helper.
+
+FLOPs are 2 per multiply-add and cover the matrix products (linear layers, the patch
+convolution, attention scores and values): what ``torch.utils.flop_counter.FlopCounterMode``
+counts. Element-wise work (norms, activations, RoPE, residuals) is left out of both.
+
+Per sample, with ``S`` tokens, width ``d``, MLP ratio ``r``:
+
+- backbone layer: ``2 S d^2 (4 + 2 r)`` (qkv, output projection, MLP) ``+ 4 S^2 d`` (attention);
+- vision: ``2 N_v (3 p^2) d`` (patch convolution);
+- other: ``2 T_max d_text d`` (text projection of every slot) ``+ 2 P d`` (proprio projection);
+- head (DiT width ``w``, ``L_h`` blocks, ``K`` DDIM steps, chunk ``C``): per pass
+  ``2 C A w + L_h (2 C w^2 (4 + 2 r) + 4 C^2 w) + 2 C w A``, plus the conditioning
+  ``2 d w`` (once), ``K * 4 w^2`` (timestep MLP, shared by the batch) and
+  ``K * 2 w (6 L_h + 2) w`` (adaLN modulations).
+
+Examples:
+    >>> from ac2vla_rl.models import VLAConfig, dense_step_flops
+    >>> split = dense_step_flops(VLAConfig())
+    >>> sorted(split)
+    ['backbone', 'head', 'other', 'total', 'vision']
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from torch.utils.flop_counter import FlopCounterMode
+
+from ac2vla_rl.models.config import VLAConfig
+
+__all__ = [
+    "backbone_flops",
+    "backbone_layer_flops",
+    "dense_step_flops",
+    "head_flops",
+    "measure_flops",
+    "other_flops",
+    "vision_flops",
+]
+
+
+def backbone_layer_flops(n_tokens: int, d: int, mlp_ratio: int = 4) -> int:
+    """One block on one sample of ``n_tokens`` tokens."""
+    return 2 * n_tokens * d * d * (4 + 2 * mlp_ratio) + 4 * n_tokens * n_tokens * d
+
+
+def backbone_flops(
+    config: VLAConfig, n_tokens: int | None = None, n_layers: int | None = None, batch: int = 1
+) -> int:
+    """``n_layers`` blocks (all by default) on ``batch`` samples of ``n_tokens`` (``seq_len``)."""
+    s = config.seq_len if n_tokens is None else n_tokens
+    layers = config.n_layers if n_layers is None else n_layers
+    return batch * layers * backbone_layer_flops(s, config.d_model, config.mlp_ratio)
+
+
+def vision_flops(config: VLAConfig, batch: int = 1) -> int:
+    """The patch embedding."""
+    return batch * 2 * config.n_vision * 3 * config.patch_size**2 * config.d_model
+
+
+def other_flops(config: VLAConfig, batch: int = 1) -> int:
+    """Text projection (all ``max_text_tokens`` slots are projected) and proprio projection."""
+    t = config.max_text_tokens
+    return batch * 2 * config.d_model * (t * config.text_dim + config.proprio_dim)
+
+
+def head_flops(config: VLAConfig, batch: int = 1, steps: int | None = None) -> int:
+    """DDIM sampling with ``steps`` passes (``ddim_steps``) for ``batch`` samples."""
+    k = config.ddim_steps if steps is None else steps
+    w, c, a, lh = config.head_width, config.chunk_len, config.action_dim, config.head_layers
+    per_pass = 4 * c * a * w + lh * (2 * c * w * w * (4 + 2 * 4) + 4 * c * c * w)
+    cond = batch * 2 * config.d_model * w + k * 4 * w * w + batch * k * 2 * w * (6 * lh + 2) * w
+    return batch * k * per_pass + cond
+
+
+def dense_step_flops(
+    config: VLAConfig,
+    n_text: int | None = None,
+    n_vision: int | None = None,
+    batch: int = 1,
+    steps: int | None = None,
+) -> dict[str, int]:
+    """Analytic FLOPs of one dense control step, split ``vision/other/backbone/head/total``.
+
+    Args:
+        config: model configuration.
+        n_text: text tokens in the sequence (``max_text_tokens`` by default; the policy passes
+            the unpadded count it runs).
+        n_vision: vision tokens in the backbone (``n_vision`` by default; fewer when compacted).
+        batch: samples.
+        steps: DDIM steps.
+    """
+    t = config.max_text_tokens if n_text is None else n_text
+    nv = config.n_vision if n_vision is None else n_vision
+    out = {
+        "vision": vision_flops(config, batch),
+        "other": other_flops(config, batch),
+        "backbone": backbone_flops(config, nv + t + 2, batch=batch),
+        "head": head_flops(config, batch, steps),
+    }
+    out["total"] = sum(out.values())
+    return out
+
+
+def measure_flops(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
+    """Total FLOPs ``FlopCounterMode`` counts while running ``fn(*args, **kwargs)``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models import measure_flops
+        >>> measure_flops(torch.mm, torch.ones(2, 3), torch.ones(3, 4))
+        48
+    """
+    with FlopCounterMode(display=False) as counter:
+        fn(*args, **kwargs)
+    return int(counter.get_total_flops())

@@ -1,0 +1,64 @@
+"""Vision tokens: a patch embedding trained from scratch with learned 2-D position embeddings.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models import VLAConfig, VisionEncoder
+    >>> enc = VisionEncoder(VLAConfig(d_model=32, n_heads=2))
+    >>> enc(torch.zeros(2, 3, 84, 84, dtype=torch.uint8)).shape
+    torch.Size([2, 100, 32])
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ac2vla_rl.models.config import VLAConfig
+
+__all__ = ["VisionEncoder"]
+
+
+class VisionEncoder(nn.Module):
+    """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``V`` ``[B, N_v, d]``.
+
+    A ``Conv2d`` with kernel = stride = ``patch_size`` embeds each patch; the remainder
+    ``image_size % patch_size`` is cropped (centred) first. Learned row and column embeddings
+    (``[grid, d]`` each) are added, so token ``i = r * grid + c`` gets ``row[r] + col[c]``.
+    Pixels are scaled to ``[-1, 1]`` inside (``x / 127.5 - 1``); float input is taken as
+    already in ``[0, 255]``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models import VLAConfig, VisionEncoder
+        >>> cfg = VLAConfig(image_size=64, d_model=16, n_heads=2)
+        >>> VisionEncoder(cfg)(torch.zeros(3, 64, 64, dtype=torch.uint8)[None]).shape
+        torch.Size([1, 64, 16])
+    """
+
+    def __init__(self, config: VLAConfig):
+        super().__init__()
+        self.config = config
+        d, g, p = config.d_model, config.grid, config.patch_size
+        self.patch = nn.Conv2d(3, d, kernel_size=p, stride=p)
+        self.row = nn.Parameter(torch.randn(g, d) * 0.02)
+        self.col = nn.Parameter(torch.randn(g, d) * 0.02)
+        used = g * p
+        self._crop = ((config.image_size - used) // 2, used)
+
+    def position_embeddings(self) -> torch.Tensor:
+        """The ``[N_v, d]`` position embeddings ``row[r] + col[c]``."""
+        g = self.config.grid
+        return (self.row[:, None, :] + self.col[None, :, :]).reshape(g * g, -1)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        if pixels.shape[-3:] != (3, self.config.image_size, self.config.image_size):
+            raise ValueError(
+                f"pixels of shape {tuple(pixels.shape)}; expected [B, 3, {self.config.image_size}, "
+                f"{self.config.image_size}]"
+            )
+        start, used = self._crop
+        if used != pixels.shape[-1]:
+            pixels = pixels[..., start : start + used, start : start + used]
+        x = pixels.to(self.patch.weight.dtype) / 127.5 - 1.0
+        x = self.patch(x)  # [B, d, g, g]
+        return x.flatten(2).transpose(1, 2) + self.position_embeddings()

@@ -1,0 +1,210 @@
+"""The dense VLA: vision tokens + instruction tokens + proprio + cognition -> backbone -> DiT head.
+
+Sequence order ``[vision (N_v), text (T_max), proprio (1), cognition (1)]``; ``z_t`` is the
+final-norm hidden state of the cognition token (the last one), CogACT's cognition feature, and the
+DiT head samples an action chunk ``[B, H+1, A]`` conditioned on it.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2)
+    >>> vla = DenseVLA(cfg)
+    >>> pixels = torch.zeros(2, 3, 84, 84, dtype=torch.uint8)
+    >>> z = vla.forward_z(pixels, torch.zeros(2, 9), torch.tensor([[0], [3]]))
+    >>> z.shape, vla.sample_actions(z, torch.Generator().manual_seed(0)).shape
+    (torch.Size([2, 32]), torch.Size([2, 16, 7]))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from ac2vla_rl.models.action_head import DiffusionActionHead
+from ac2vla_rl.models.backbone import Backbone
+from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.rope import default_positions
+from ac2vla_rl.models.text import TextEmbedder
+from ac2vla_rl.models.vision import VisionEncoder
+
+__all__ = ["DenseVLA", "registered_instructions"]
+
+
+def registered_instructions(num_tasks: int) -> list[str]:
+    """The instructions of task ids ``0 .. num_tasks - 1`` from :data:`ac2vla_rl.envs.TASKS`."""
+    from ac2vla_rl.envs.tasks import TASKS
+
+    by_id = {spec.task_id: spec.instruction for spec in TASKS.values()}
+    missing = [i for i in range(num_tasks) if i not in by_id]
+    if missing:
+        raise ValueError(f"no registered task with id {missing}; pass instructions= explicitly")
+    return [by_id[i] for i in range(num_tasks)]
+
+
+class DenseVLA(nn.Module):
+    """The dense VLA policy network (no routing: every token, every layer, every step).
+
+    Args:
+        config: model configuration (:class:`VLAConfig` defaults when None).
+        instructions: one instruction per task id; the registered tasks' when None.
+
+    Keyword Args:
+        embed_text: run the frozen text encoder now; ``False`` leaves a zero instruction table
+            to be filled by ``load_state_dict`` (loading a checkpoint needs no text model).
+
+    Buffers ``proprio_mean``/``proprio_std`` normalise ``proprio`` (set them from the training
+    data with :meth:`set_proprio_stats`; they are saved with the weights).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+        >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2)
+        >>> vla = DenseVLA(cfg)
+        >>> batch = {"pixels": torch.zeros(4, 3, 84, 84, dtype=torch.uint8),
+        ...          "proprio": torch.zeros(4, 9), "task_id": torch.zeros(4, 1, dtype=torch.long),
+        ...          "action_chunk": torch.zeros(4, 16, 7)}
+        >>> vla.loss(batch).dim()
+        0
+    """
+
+    def __init__(
+        self,
+        config: VLAConfig | None = None,
+        instructions: Sequence[str] | None = None,
+        *,
+        embed_text: bool = True,
+    ):
+        super().__init__()
+        config = VLAConfig() if config is None else config
+        self.config = config
+        if embed_text and instructions is None:
+            instructions = registered_instructions(config.num_tasks)
+        d = config.d_model
+        self.vision = VisionEncoder(config)
+        self.text = TextEmbedder(config, instructions if embed_text else None)
+        self.proprio_proj = nn.Linear(config.proprio_dim, d)
+        self.cognition = nn.Parameter(torch.randn(d) * 0.02)
+        self.backbone = Backbone(config)
+        self.head = DiffusionActionHead(config)
+        self.register_buffer("proprio_mean", torch.zeros(config.proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(config.proprio_dim))
+
+    # -- stages -------------------------------------------------------------------------
+    @torch.no_grad()
+    def set_proprio_stats(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-3) -> None:
+        """Set the ``proprio`` normalisation (``std`` floored at ``eps``)."""
+        self.proprio_mean.copy_(mean.reshape(-1))
+        self.proprio_std.copy_(std.reshape(-1).clamp_min(eps))
+
+    def encode_vision(self, pixels: torch.Tensor) -> torch.Tensor:
+        """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``V`` ``[B, N_v, d]``."""
+        return self.vision(pixels)
+
+    def embed_text(self, task_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``task_id`` ``[B, 1]`` (or ``[B]``) -> ``(E [B, T_max, d], mask [B, T_max] bool)``."""
+        return self.text(task_id)
+
+    def embed_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
+        """``proprio`` ``[B, P]`` -> the proprio token ``[B, 1, d]`` (normalised, projected)."""
+        x = (proprio.to(self.proprio_mean.dtype) - self.proprio_mean) / self.proprio_std
+        return self.proprio_proj(x)[:, None]
+
+    def assemble(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        positions: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The backbone input ``(tokens [B, S, d], positions, key_padding_mask or None)``.
+
+        ``positions`` default to :func:`~ac2vla_rl.models.rope.default_positions` for ``V``'s
+        token count. Text slots padded in *every* sample are dropped (their positions with
+        them; RoPE positions are explicit, so the result is the same as masking them), and the
+        key-padding mask is ``None`` when nothing else is padded.
+        """
+        b, n_v, d = V.shape
+        n_t = E.shape[1]
+        if positions is None:
+            positions = default_positions(n_v, n_t, device=V.device)
+        tokens = torch.cat(
+            (V, E, self.embed_proprio(proprio), self.cognition.expand(b, 1, d)), dim=1
+        )
+        if mask is None or bool(mask.all()):
+            return tokens, positions, None
+        used = mask.any(0)
+        if not bool(used.all()):
+            dev = V.device
+            idx = torch.cat(
+                (
+                    torch.arange(n_v, device=dev),
+                    n_v + used.nonzero().reshape(-1),
+                    torch.arange(n_v + n_t, n_v + n_t + 2, device=dev),
+                )
+            )
+            tokens, positions, mask = tokens[:, idx], positions[..., idx], mask[:, used]
+        if bool(mask.all()):
+            return tokens, positions, None
+        ones = mask.new_ones(b, n_v)
+        kpm = torch.cat((ones, mask, mask.new_ones(b, 2)), dim=1)
+        return tokens, positions, kpm
+
+    def backbone_forward(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        positions: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Run the backbone on ``[V, E, proprio, cognition]``; returns ``z_t`` ``[B, d]``."""
+        tokens, positions, kpm = self.assemble(V, E, mask, proprio, positions)
+        return self.backbone(tokens, positions, kpm)[:, -1]
+
+    def forward_z(
+        self, pixels: torch.Tensor, proprio: torch.Tensor, task_id: torch.Tensor
+    ) -> torch.Tensor:
+        """Observation -> cognition feature ``z_t`` ``[B, d]``."""
+        E, mask = self.embed_text(task_id)
+        return self.backbone_forward(self.encode_vision(pixels), E, mask, proprio)
+
+    def sample_actions(
+        self,
+        z: torch.Tensor,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+    ) -> torch.Tensor:
+        """DDIM-sample action chunks ``[B, H+1, A]`` from ``z`` (``steps`` default 8)."""
+        return self.head.sample(z, generator=generator, steps=steps)
+
+    def forward(
+        self,
+        pixels: torch.Tensor,
+        proprio: torch.Tensor,
+        task_id: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Observation -> sampled action chunk ``[B, H+1, A]``."""
+        return self.sample_actions(self.forward_z(pixels, proprio, task_id), generator)
+
+    def loss(
+        self,
+        batch: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        repeats: int | None = None,
+    ) -> torch.Tensor:
+        """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
+
+        ``batch`` holds ``pixels`` ``[B, 3, H, W]`` uint8, ``proprio`` ``[B, P]``, ``task_id``
+        ``[B, 1]`` and ``action_chunk`` (a TensorDict or a dict). Each backbone pass trains the
+        head on ``repeats`` noise draws (``config.head_repeats`` when None); ``generator`` draws
+        the timesteps and noise.
+        """
+        z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+        target = batch["action_chunk"].to(z.dtype)
+        reps = self.config.head_repeats if repeats is None else repeats
+        return self.head.loss(z, target, generator=generator, repeats=reps)
