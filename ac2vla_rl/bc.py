@@ -1,0 +1,482 @@
+"""Behaviour cloning of the dense VLA (diffusion loss) on a demo buffer, resumable exactly.
+
+:class:`BCDataset` turns demonstrations (a TorchRL ``ReplayBuffer`` such as
+``ac2vla_rl.demos.load_demos(path)`` returns, or a flat ``TensorDict`` of transitions ordered by
+episode) into training samples ``pixels`` ``[3, H, W]`` uint8, ``proprio`` ``[P]``, ``task_id``
+``[1]`` and ``action_chunk`` ``[H+1, A]``: the actions ``t .. t+H`` of the same episode, the last
+action repeated past the episode's end. :func:`train_bc` trains on it.
+
+Determinism: batch ``s`` (indices, pixel shifts, diffusion timesteps and noise) is drawn from a
+``torch.Generator`` seeded from ``(seed, s)`` alone, and checkpoints hold the weights, the
+optimizer, the step and every RNG state, so training ``N`` steps in one go or in two runs with a
+resume in between gives identical weights.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from ac2vla_rl.bc import BCDataset
+    >>> demos = TensorDict({"pixels": torch.zeros(5, 3, 84, 84, dtype=torch.uint8),
+    ...     "proprio": torch.zeros(5, 9), "task_id": torch.zeros(5, 1, dtype=torch.long),
+    ...     "action": torch.arange(5.)[:, None].expand(5, 7),
+    ...     "episode": torch.tensor([0, 0, 0, 1, 1])}, [5])
+    >>> data = BCDataset.from_source(demos, chunk_len=4)
+    >>> data.get(torch.tensor([1]))["action_chunk"][0, :, 0].tolist()
+    [1.0, 2.0, 2.0, 2.0]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import random
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+
+from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
+from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.vla import DenseVLA
+
+__all__ = [
+    "BCDataset",
+    "BCOptions",
+    "BCResult",
+    "EPISODE_KEYS",
+    "chunk_indices",
+    "random_shift",
+    "step_generator",
+    "train_bc",
+]
+
+#: where the episode index is looked for, in order (a ``SliceSampler``'s ``traj_key`` first)
+EPISODE_KEYS: tuple = ("episode", "episode_id", "episode_index", ("collector", "traj_ids"))
+TRAIN_FORMAT = "ac2vla_rl.dense_vla"  # a trainer checkpoint is also a policy checkpoint
+TRAIN_VERSION = 1
+
+
+def chunk_indices(episode: torch.Tensor, chunk_len: int) -> torch.Tensor:
+    """Indices ``[N, chunk_len]`` of the actions ``t .. t + chunk_len - 1`` of each frame's episode.
+
+    ``episode`` ``[N]`` labels frames stored contiguously per episode (a new episode starts
+    wherever the label changes); indices past an episode's last frame repeat that frame.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.bc import chunk_indices
+        >>> chunk_indices(torch.tensor([7, 7, 7, 2, 2]), 3).tolist()
+        [[0, 1, 2], [1, 2, 2], [2, 2, 2], [3, 4, 4], [4, 4, 4]]
+    """
+    episode = episode.reshape(-1)
+    n = episode.numel()
+    starts = torch.ones(n, dtype=torch.bool)
+    starts[1:] = episode[1:] != episode[:-1]
+    segment = torch.cumsum(starts.long(), 0) - 1
+    seg_end = torch.zeros(int(segment[-1]) + 1, dtype=torch.long)
+    seg_end.scatter_reduce_(0, segment, torch.arange(n), reduce="amax", include_self=False)
+    end = seg_end[segment]
+    idx = torch.arange(n)[:, None] + torch.arange(chunk_len)[None]
+    return torch.minimum(idx, end[:, None])
+
+
+def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """DrQ-style augmentation: replicate-pad by ``pad`` pixels, crop back at a random offset.
+
+    One offset per image, drawn from ``generator``; ``pad = 0`` returns ``pixels`` unchanged.
+    """
+    if pad <= 0:
+        return pixels
+    b, _, h, w = pixels.shape
+    padded = F.pad(pixels.float(), (pad, pad, pad, pad), mode="replicate")
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
+    out = torch.stack([padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
+    return out.round().to(pixels.dtype)
+
+
+def step_generator(seed: int, step: int) -> torch.Generator:
+    """The generator of training step ``step``: seeded from SHA-256 of ``(seed, step)``."""
+    digest = hashlib.sha256(f"ac2vla_rl.bc:{int(seed)}:{int(step)}".encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+
+
+class BCDataset:
+    """Frames and their action-chunk targets, indexed by ``get(indices)``.
+
+    Holds the source tensordict (``pixels``, ``proprio``, ``task_id``, and ``action`` or
+    ``action_chunk``; memory-mapped storage stays memory-mapped) and, when the chunks are not
+    stored, the ``[N, H+1]`` action indices from :func:`chunk_indices`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from ac2vla_rl.bc import BCDataset
+        >>> td = TensorDict({"pixels": torch.zeros(3, 3, 84, 84, dtype=torch.uint8),
+        ...     "proprio": torch.zeros(3, 9), "task_id": torch.zeros(3, 1, dtype=torch.long),
+        ...     "action_chunk": torch.zeros(3, 16, 7)}, [3])
+        >>> len(BCDataset(td))
+        3
+    """
+
+    def __init__(self, frames: TensorDictBase, chunk_index: torch.Tensor | None = None):
+        missing = [k for k in ("pixels", "proprio", "task_id") if k not in frames.keys()]
+        if chunk_index is None and "action_chunk" not in frames.keys():
+            missing.append("action_chunk (or action + an episode index)")
+        if missing:
+            raise KeyError(f"BC data is missing {', '.join(missing)}")
+        self.frames = frames
+        self.chunk_index = chunk_index
+
+    @classmethod
+    def from_source(
+        cls,
+        source: Any,
+        chunk_len: int = 16,
+        episode_key: Any = None,
+    ) -> BCDataset:
+        """From a ``ReplayBuffer`` (its stored frames) or a flat ``TensorDict``.
+
+        Without ``action_chunk``, chunks come from ``action`` and the episode index
+        ``episode_key`` (the buffer sampler's ``traj_key``, else the first of
+        :data:`EPISODE_KEYS` present).
+        """
+        frames = source
+        sampler_key = None
+        if hasattr(source, "storage") and not isinstance(source, TensorDictBase):
+            sampler_key = getattr(getattr(source, "sampler", None), "traj_key", None)
+            frames = source.storage[: len(source)]
+        if not isinstance(frames, TensorDictBase):
+            raise TypeError(f"BC data must be a ReplayBuffer or a TensorDict, got {type(source)}")
+        frames = frames.reshape(-1)
+        if "action_chunk" in frames.keys():
+            return cls(frames)
+        keys = [episode_key] if episode_key is not None else [sampler_key, *EPISODE_KEYS]
+        keys = [k for k in keys if k is not None and k in frames.keys(include_nested=True)]
+        if not keys or "action" not in frames.keys():
+            raise KeyError(
+                "BC data needs action_chunk, or action plus an episode index (one of "
+                f"{EPISODE_KEYS} or episode_key=...); found keys {list(frames.keys(True))}"
+            )
+        return cls(frames, chunk_indices(frames.get(keys[0]).reshape(-1), chunk_len))
+
+    def __len__(self) -> int:
+        return self.frames.shape[0]
+
+    def get(self, indices: torch.Tensor) -> TensorDict:
+        """Samples ``pixels``, ``proprio``, ``task_id``, ``action_chunk`` at ``indices``."""
+        f = self.frames
+        out = {
+            "pixels": f.get("pixels")[indices],
+            "proprio": f.get("proprio")[indices].float(),
+            "task_id": f.get("task_id")[indices].reshape(-1, 1).long(),
+        }
+        if self.chunk_index is None:
+            out["action_chunk"] = f.get("action_chunk")[indices].float()
+        else:
+            out["action_chunk"] = f.get("action")[self.chunk_index[indices]].float()
+        return TensorDict(out, batch_size=[len(indices)])
+
+    def proprio_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and standard deviation of ``proprio`` over all frames."""
+        p = self.frames.get("proprio")[:].float()
+        return p.mean(0), p.std(0)
+
+
+@dataclass
+class BCOptions:
+    """Behaviour-cloning options (``train/pretrain.py`` turns each field into a CLI flag)."""
+
+    #: optimisation steps in total
+    steps: int = 4000
+    #: samples per step
+    batch_size: int = 32
+    #: peak learning rate (AdamW)
+    lr: float = 3e-4
+    #: AdamW weight decay, on weight matrices only
+    weight_decay: float = 0.05
+    #: linear warm-up steps
+    warmup_steps: int = 200
+    #: final learning rate of the cosine decay, as a fraction of ``lr``
+    min_lr_ratio: float = 0.1
+    #: gradient-norm clipping (0 disables it)
+    grad_clip: float = 1.0
+    #: seed of the batches, augmentation and diffusion noise (and the model initialisation)
+    seed: int = 0
+    #: random-shift augmentation in pixels (0 disables it)
+    shift_pixels: int = 4
+    #: trainer checkpoint path (also a policy checkpoint); None saves nothing
+    checkpoint_path: str | None = None
+    #: save every this many steps (and at the end)
+    checkpoint_every: int = 500
+    #: closed-loop success check every this many steps (0 disables it)
+    eval_every: int = 0
+    #: tasks of the success check
+    eval_tasks: list[str] = field(default_factory=lambda: ["Lift"])
+    #: episodes per task of the success check
+    eval_episodes: int = 5
+    #: step limit of the success-check episodes (the task's horizon when None)
+    eval_max_steps: int | None = None
+    #: record the loss every this many steps
+    log_every: int = 10
+    #: show a tqdm progress bar
+    progress: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (stored in checkpoints)."""
+        return asdict(self)
+
+
+@dataclass
+class BCResult:
+    """What :func:`train_bc` returns."""
+
+    model: DenseVLA
+    step: int
+    history: list[dict[str, float]]
+    checkpoint_path: str | None = None
+
+
+def _lr_at(opts: BCOptions, step: int) -> float:
+    if step < opts.warmup_steps:
+        return opts.lr * (step + 1) / opts.warmup_steps
+    span = max(1, opts.steps - opts.warmup_steps)
+    progress = min(1.0, (step - opts.warmup_steps) / span)
+    ratio = opts.min_lr_ratio + (1 - opts.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    return opts.lr * ratio
+
+
+def _make_optimizer(model: DenseVLA, opts: BCOptions) -> torch.optim.Optimizer:
+    decay = [p for p in model.parameters() if p.requires_grad and p.dim() >= 2]
+    no_decay = [p for p in model.parameters() if p.requires_grad and p.dim() < 2]
+    return torch.optim.AdamW(
+        [
+            {"params": decay, "weight_decay": opts.weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ],
+        lr=opts.lr,
+        betas=(0.9, 0.95),
+    )
+
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+        "numpy": {
+            "name": np_state[0],
+            "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+    }
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state(
+        (
+            n["name"],
+            n["keys"].numpy().astype(np.uint32),
+            n["pos"],
+            n["has_gauss"],
+            n["cached_gaussian"],
+        )
+    )
+
+
+def _save(path, model, opt, step, opts, history) -> None:
+    atomic_save(
+        {
+            "format": TRAIN_FORMAT,
+            "version": TRAIN_VERSION,
+            "config": model.config.to_dict(),
+            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "metadata": {"trained_steps": step, "bc_options": opts.to_dict()},
+            "trainer": {
+                "step": step,
+                "optimizer": opt.state_dict(),
+                "rng": _rng_state(),
+                "history": history,
+            },
+        },
+        path,
+    )
+
+
+def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
+    # options that change the trajectory must match for an exact resume
+    for name in (
+        "batch_size",
+        "lr",
+        "weight_decay",
+        "warmup_steps",
+        "min_lr_ratio",
+        "grad_clip",
+        "seed",
+        "shift_pixels",
+        "steps",
+    ):
+        if saved.get(name) != getattr(opts, name):
+            raise ValueError(
+                f"cannot resume {path!r}: option {name}={getattr(opts, name)!r} differs from the "
+                f"checkpoint's {saved.get(name)!r}"
+            )
+
+
+def train_bc(
+    config: VLAConfig | None,
+    data: Any,
+    options: BCOptions | None = None,
+    *,
+    instructions: Sequence[str] | None = None,
+    resume: bool = True,
+    evaluate: Callable[[Any, str, int, int], dict] | None = None,
+) -> BCResult:
+    """Train a :class:`DenseVLA` by behaviour cloning (diffusion ``eps``-MSE on action chunks).
+
+    Args:
+        config: model configuration (a new model); ignored when resuming (the checkpoint's is
+            used, and a different one raises ``ValueError``).
+        data: a :class:`BCDataset`, a ``ReplayBuffer`` or a ``TensorDict`` of demo frames.
+        options: :class:`BCOptions`.
+
+    Keyword Args:
+        instructions: one per task id (the registered tasks' by default).
+        resume: continue from ``options.checkpoint_path`` when it exists.
+        evaluate: the closed-loop check, ``evaluate(policy, task, episodes, seed) -> dict``
+            with ``success_rate`` (:func:`ac2vla_rl.eval.evaluate_success` by default).
+
+    Returns:
+        :class:`BCResult` (the model in eval mode, the step reached, the loss history).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from ac2vla_rl.bc import BCOptions, train_bc
+        >>> from ac2vla_rl.models import VLAConfig
+        >>> cfg = VLAConfig(image_size=16, d_model=16, n_heads=2, n_layers=1, head_width=16,
+        ...                 head_heads=2, max_text_tokens=4, text_dim=8)
+        >>> td = TensorDict({"pixels": torch.zeros(8, 3, 16, 16, dtype=torch.uint8),
+        ...     "proprio": torch.zeros(8, 9), "task_id": torch.zeros(8, 1, dtype=torch.long),
+        ...     "action_chunk": torch.zeros(8, 16, 7)}, [8])
+        >>> res = train_bc(cfg, td, BCOptions(steps=2, batch_size=4, progress=False))
+        >>> res.step, len(res.history) > 0
+        (2, True)
+    """
+    opts = options or BCOptions()
+    dataset = (
+        data
+        if isinstance(data, BCDataset)
+        else BCDataset.from_source(data, chunk_len=(config or VLAConfig()).chunk_len)
+    )
+    ckpt = opts.checkpoint_path
+    start, history = 0, []
+    if resume and ckpt is not None and Path(ckpt).is_file():
+        saved = read_checkpoint(
+            ckpt, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict", "trainer")
+        )
+        saved_cfg = VLAConfig.from_dict(dict(saved["config"]))
+        if config is not None and config != saved_cfg:
+            raise ValueError(f"cannot resume {ckpt!r}: its VLAConfig differs from the one given")
+        _check_options(saved["metadata"]["bc_options"], opts, ckpt)
+        model = DenseVLA(saved_cfg, embed_text=False)
+        model.load_state_dict(saved["state_dict"])
+        opt = _make_optimizer(model, opts)
+        opt.load_state_dict(saved["trainer"]["optimizer"])
+        start = int(saved["trainer"]["step"])
+        history = list(saved["trainer"]["history"])
+        _set_rng_state(saved["trainer"]["rng"])
+    else:
+        torch.manual_seed(opts.seed)
+        model = DenseVLA(config, instructions)
+        model.set_proprio_stats(*dataset.proprio_stats())
+        opt = _make_optimizer(model, opts)
+    model.train()
+
+    bar = None
+    if opts.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=opts.steps, initial=start, desc="bc", dynamic_ncols=True)
+    n = len(dataset)
+    t_last, samples = time.perf_counter(), 0
+    for step in range(start, opts.steps):
+        gen = step_generator(opts.seed, step)
+        batch = dataset.get(torch.randint(0, n, (opts.batch_size,), generator=gen))
+        batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
+        lr = _lr_at(opts, step)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        loss = model.loss(batch, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if opts.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), opts.grad_clip)
+        opt.step()
+        samples += opts.batch_size
+        done = step + 1
+        if done % opts.log_every == 0 or done == opts.steps:
+            now = time.perf_counter()
+            rate = samples / max(now - t_last, 1e-9)
+            t_last, samples = now, 0
+            history.append(
+                {"step": done, "loss": float(loss.detach()), "lr": lr, "samples_per_s": rate}
+            )
+            if bar is not None:
+                bar.set_postfix(loss=f"{float(loss):.4f}", samples_s=f"{rate:.1f}")
+        if opts.eval_every and done % opts.eval_every == 0:
+            history.append({"step": done, **_closed_loop(model, opts, evaluate)})
+            model.train()
+        if ckpt is not None and (done % opts.checkpoint_every == 0 or done == opts.steps):
+            _save(ckpt, model, opt, done, opts, history)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    model.eval()
+    return BCResult(model, max(start, opts.steps), history, ckpt)
+
+
+def _closed_loop(model: DenseVLA, opts: BCOptions, evaluate) -> dict[str, float]:
+    """Success rate per eval task; the global RNG states are restored afterwards."""
+    from ac2vla_rl.policy import DenseVLAPolicy
+
+    if evaluate is None:
+        from ac2vla_rl.eval import evaluate_success
+
+        def evaluate(policy, task, episodes, seed):
+            return evaluate_success(
+                policy, task, episodes=episodes, seed=seed, max_steps=opts.eval_max_steps
+            )
+
+    rng = _rng_state()
+    model.eval()
+    out = {}
+    try:
+        policy = DenseVLAPolicy(model, seed=opts.seed)
+        for task in opts.eval_tasks:
+            out[f"success/{task}"] = float(
+                evaluate(policy, task, opts.eval_episodes, opts.seed)["success_rate"]
+            )
+    finally:
+        _set_rng_state(rng)
+    return out
+
+
+def options_from_dict(data: dict[str, Any]) -> BCOptions:
+    """:class:`BCOptions` from a plain dict (unknown keys raise ``ValueError``)."""
+    known = {f.name for f in fields(BCOptions)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown BCOptions fields: {', '.join(unknown)}")
+    return BCOptions(**data)

@@ -1,0 +1,205 @@
+"""Behaviour cloning: data pipeline, loss falls, exact resume, CLI options."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+
+from ac2vla_rl.bc import BCDataset, BCOptions, chunk_indices, random_shift, step_generator, train_bc
+from ac2vla_rl.models import VLAConfig
+from ac2vla_rl.policy import DenseVLAPolicy
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+import pretrain  # noqa: E402
+
+CFG = VLAConfig(
+    image_size=16,
+    d_model=16,
+    n_heads=2,
+    n_layers=1,
+    head_width=16,
+    head_heads=2,
+    max_text_tokens=6,
+    text_dim=8,
+    chunk_len=4,
+    diffusion_steps=20,
+    ddim_steps=4,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def demos(n_episodes: int = 3, length: int = 5) -> ReplayBuffer:
+    """A tiny synthetic demo buffer: episodes of ``length`` frames, actions set by the image."""
+    g = torch.Generator().manual_seed(0)
+    n = n_episodes * length
+    pixels = torch.randint(0, 256, (n, 3, 16, 16), dtype=torch.uint8, generator=g)
+    step = torch.arange(n) % length
+    action = torch.stack([(pixels[:, c].float().mean((1, 2)) / 128 - 1) for c in range(3)], -1)
+    action = torch.cat([action, (step[:, None] / length).expand(n, 4)], -1)
+    td = TensorDict(
+        {
+            "pixels": pixels,
+            "proprio": torch.randn(n, 9, generator=g),
+            "task_id": (torch.arange(n) // length % 4)[:, None],
+            "action": action,
+            "episode": torch.arange(n) // length,
+            "step": step,
+        },
+        [n],
+    )
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=2, traj_key="episode")
+    )
+    rb.extend(td)
+    return rb
+
+
+def test_chunks_are_consecutive_actions_padded_with_the_last_action_of_the_episode():
+    data = BCDataset.from_source(demos(2, 5), chunk_len=4)
+    actions = data.frames["action"]
+    sample = data.get(torch.tensor([0, 3, 4, 5]))
+    assert sample["action_chunk"].shape == (4, 4, 7)
+    assert torch.equal(sample["action_chunk"][0], actions[0:4])
+    assert torch.equal(sample["action_chunk"][1], actions[[3, 4, 4, 4]])  # episode 0 ends at 4
+    assert torch.equal(sample["action_chunk"][2], actions[[4, 4, 4, 4]])
+    assert torch.equal(sample["action_chunk"][3], actions[5:9])  # episode 1 starts fresh
+    assert chunk_indices(torch.tensor([3, 3, 1]), 2).tolist() == [[0, 1], [1, 1], [2, 2]]
+
+
+def test_dataset_without_episode_index_is_refused():
+    td = demos().storage[:15].exclude("episode")
+    with pytest.raises(KeyError, match="episode"):
+        BCDataset.from_source(td, chunk_len=4)
+
+
+def test_random_shift_is_seeded_and_keeps_shape():
+    x = torch.randint(0, 256, (4, 3, 16, 16), dtype=torch.uint8)
+    a = random_shift(x, 2, step_generator(0, 5))
+    assert a.shape == x.shape and a.dtype == torch.uint8
+    assert torch.equal(a, random_shift(x, 2, step_generator(0, 5)))
+    assert torch.equal(random_shift(x, 0, step_generator(0, 5)), x)
+
+
+def test_tiny_config_trains_and_the_loss_falls():
+    opts = BCOptions(
+        steps=60,
+        batch_size=15,
+        lr=3e-3,
+        warmup_steps=5,
+        shift_pixels=0,
+        log_every=1,
+        progress=False,
+    )
+    result = train_bc(CFG, demos(), opts)
+    losses = [h["loss"] for h in result.history]
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < 0.7 * first, (first, last)
+    assert not result.model.training
+    assert all(h["samples_per_s"] > 0 for h in result.history)
+
+
+def _opts(path, steps=6):
+    return BCOptions(
+        steps=steps,
+        batch_size=6,
+        lr=1e-3,
+        warmup_steps=2,
+        checkpoint_path=str(path),
+        checkpoint_every=3,
+        log_every=1,
+        progress=False,
+        shift_pixels=2,
+    )
+
+
+def test_resume_after_interruption_gives_identical_weights(tmp_path):
+    data = BCDataset.from_source(demos(), chunk_len=CFG.chunk_len)
+    straight = train_bc(CFG, data, _opts(tmp_path / "straight.pt"))
+
+    class Interrupt(Exception):
+        pass
+
+    # interrupted run: stop right after the step-3 checkpoint is written
+    path = tmp_path / "resumed.pt"
+    opts = _opts(path)
+    import ac2vla_rl.bc as bc
+
+    real_save = bc._save
+
+    def save_then_stop(*args):
+        real_save(*args)
+        raise Interrupt
+
+    bc._save = save_then_stop
+    try:
+        with pytest.raises(Interrupt):
+            train_bc(CFG, data, opts)
+    finally:
+        bc._save = real_save
+    assert torch.load(path, weights_only=True)["trainer"]["step"] == 3
+    torch.manual_seed(12345)  # a "new process": global RNG elsewhere
+    resumed = train_bc(CFG, data, opts)
+    assert resumed.step == 6
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [h["loss"] for h in straight.history] == [h["loss"] for h in resumed.history]
+    # the trainer checkpoint is also a policy checkpoint
+    policy = DenseVLAPolicy.from_checkpoint(path)
+    assert all(torch.equal(policy.model.state_dict()[k], a[k]) for k in a)
+
+
+def test_resume_with_changed_options_is_refused(tmp_path):
+    data = BCDataset.from_source(demos(), chunk_len=CFG.chunk_len)
+    train_bc(CFG, data, _opts(tmp_path / "run.pt", steps=3))
+    changed = _opts(tmp_path / "run.pt", steps=3)
+    changed.lr = 5e-4
+    with pytest.raises(ValueError, match="lr"):
+        train_bc(CFG, data, changed)
+
+
+def test_closed_loop_check_is_logged_and_keeps_training_deterministic(tmp_path):
+    data = BCDataset.from_source(demos(), chunk_len=CFG.chunk_len)
+    calls = []
+
+    def fake_eval(policy, task, episodes, seed):
+        calls.append((task, episodes, seed))
+        torch.rand(10)  # consumes global RNG: must not change training
+        return {"success_rate": 0.5}
+
+    opts = BCOptions(
+        steps=4,
+        batch_size=6,
+        eval_every=2,
+        eval_tasks=["Lift"],
+        eval_episodes=1,
+        progress=False,
+        log_every=1,
+    )
+    with_eval = train_bc(CFG, data, opts, evaluate=fake_eval)
+    opts.eval_every = 0
+    without = train_bc(CFG, data, opts)
+    assert calls == [("Lift", 1, 0), ("Lift", 1, 0)]
+    assert [h["success/Lift"] for h in with_eval.history if "success/Lift" in h] == [0.5, 0.5]
+    a, b = with_eval.model.state_dict(), without.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_pretrain_flags_come_from_the_documented_dataclass():
+    args = pretrain.parse_args(
+        ["--steps", "10", "--eval-tasks", "Lift", "Door", "--threads", "none"]
+    )
+    assert args.steps == 10 and args.eval_tasks == ["Lift", "Door"] and args.threads is None
+    assert args.batch_size == pretrain.PretrainArgs().batch_size
