@@ -1,0 +1,189 @@
+"""Closed-loop success rate of a policy on a registered task, with explicit per-episode seeds.
+
+Episode ``i`` runs with the env seeded ``seed + i`` (and, for policies with ``reset_noise``, the
+policy's noise reseeded ``seed + i``), so every episode is reproducible on its own: the same
+``seed`` gives the same result whatever the number of ``workers``.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.eval import evaluate_success
+    >>> def still(td):
+    ...     td["action"] = torch.zeros(7)
+    ...     return td
+    >>> res = evaluate_success(still, "Lift", episodes=2, seed=0, pixels=False, max_steps=3)
+    >>> res["episodes"], res["success_rate"], res["lengths"]
+    (2, 0.0, [3, 3])
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, TransformedEnv
+
+__all__ = ["evaluate_success", "make_eval_env", "wilson_interval"]
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for the default ``z``).
+
+    Examples:
+        >>> from ac2vla_rl.eval import wilson_interval
+        >>> lo, hi = wilson_interval(5, 10)
+        >>> round(lo, 3), round(hi, 3)
+        (0.237, 0.763)
+        >>> wilson_interval(0, 0)
+        (0.0, 1.0)
+    """
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def make_eval_env(
+    task: str | int,
+    *,
+    image_size: int = 84,
+    pixels: bool = True,
+    max_steps: int | None = None,
+    **env_kwargs: Any,
+) -> EnvBase:
+    """``RobosuiteEnv`` with ``StepCounter`` and :class:`ActionContextTransform` (the keys a
+    routed policy reads; a dense policy ignores them)."""
+    from ac2vla_rl.envs import RobosuiteEnv
+    from ac2vla_rl.transforms import ActionContextTransform
+
+    env = RobosuiteEnv(task, image_size=image_size, pixels=pixels, horizon=max_steps, **env_kwargs)
+    env = TransformedEnv(env)
+    env.append_transform(ActionContextTransform.with_step_counter(env))
+    return env
+
+
+def _run_episodes(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    task: str | int,
+    indices: Sequence[int],
+    seed: int,
+    env_options: dict[str, Any],
+    threads: int | None = None,
+) -> list[tuple[bool, int]]:
+    if threads is not None:
+        torch.set_num_threads(threads)
+    env = make_eval_env(task, **env_options)
+    horizon = env.base_env.horizon
+    out = []
+    try:
+        for i in indices:
+            env.set_seed(seed + i)
+            if hasattr(policy, "reset_noise"):
+                policy.reset_noise(seed + i)
+            with torch.no_grad():
+                td = env.rollout(
+                    horizon, policy, break_when_any_done=True, auto_cast_to_device=True
+                )
+            success = bool(td["next", "success"].any())
+            out.append((success, int(td.shape[0])))
+    finally:
+        env.close()
+    return out
+
+
+def evaluate_success(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    task: str | int,
+    episodes: int,
+    seed: int,
+    image_size: int = 84,
+    max_steps: int | None = None,
+    workers: int = 1,
+    json_path: str | os.PathLike | None = None,
+    *,
+    pixels: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run ``episodes`` closed-loop episodes of ``task`` and summarise their success.
+
+    Args:
+        policy: a TensorDict policy (``DenseVLAPolicy``, any ``TensorDictModule`` or a function
+            writing ``action``); episode ``i`` is seeded ``seed + i``.
+        task: registered task name or id.
+        episodes: number of episodes.
+        seed: base seed.
+        image_size: rendered image size.
+        max_steps: episode step limit (the task's horizon when None).
+        workers: processes running episodes in parallel (spawned; the policy must be
+            picklable); per-episode results do not depend on it.
+        json_path: also write the summary there as JSON (atomically).
+
+    Keyword Args:
+        pixels: render images (``False`` for policies that do not look, e.g. in tests).
+        env_kwargs: more ``RobosuiteEnv`` keyword arguments (``placement``, ...).
+
+    Returns:
+        ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
+        ``, "episode_seeds", "episode_success": [bool], "lengths": [int], "mean_length",
+        "image_size", "max_steps", "wall_s"}``.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    env_options = dict(image_size=image_size, pixels=pixels, max_steps=max_steps)
+    env_options.update(env_kwargs or {})
+    start = time.perf_counter()
+    indices = list(range(episodes))
+    if workers == 1:
+        results = _run_episodes(policy, task, indices, seed, env_options)
+    else:
+        blocks = [indices[k::workers] for k in range(workers) if indices[k::workers]]
+        with ProcessPoolExecutor(len(blocks), mp_context=get_context("spawn")) as pool:
+            futures = [
+                pool.submit(_run_episodes, policy, task, b, seed, env_options, 1) for b in blocks
+            ]
+            by_index = {}
+            for block, fut in zip(blocks, futures, strict=True):
+                by_index.update(zip(block, fut.result(), strict=True))
+        results = [by_index[i] for i in indices]
+    successes = [s for s, _ in results]
+    lengths = [n for _, n in results]
+    k = sum(successes)
+    from ac2vla_rl.envs import get_task
+
+    summary = {
+        "task": get_task(task).name,
+        "episodes": episodes,
+        "seed": seed,
+        "successes": k,
+        "success_rate": k / episodes,
+        "ci95": list(wilson_interval(k, episodes)),
+        "episode_seeds": [seed + i for i in indices],
+        "episode_success": successes,
+        "lengths": lengths,
+        "mean_length": sum(lengths) / episodes,
+        "image_size": image_size,
+        "max_steps": max_steps,
+        "wall_s": time.perf_counter() - start,
+    }
+    if json_path is not None:
+        path = Path(json_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, path)
+    return summary
