@@ -29,7 +29,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 __all__ = ["evaluate_success", "make_eval_env", "wilson_interval"]
 
@@ -64,14 +64,16 @@ def make_eval_env(
     max_steps: int | None = None,
     **env_kwargs: Any,
 ) -> EnvBase:
-    """``RobosuiteEnv`` with ``StepCounter`` and :class:`ActionContextTransform` (the keys a
-    routed policy reads; a dense policy ignores them)."""
+    """``RobosuiteEnv`` with ``StepCounter``, :class:`ActionContextTransform` and ``InitTracker``
+    (``step_count``, the action context and ``is_init``: what a routed policy reads and TorchRL
+    collectors expect; a dense policy ignores them)."""
     from ac2vla_rl.envs import RobosuiteEnv
     from ac2vla_rl.transforms import ActionContextTransform
 
     env = RobosuiteEnv(task, image_size=image_size, pixels=pixels, horizon=max_steps, **env_kwargs)
     env = TransformedEnv(env)
     env.append_transform(ActionContextTransform.with_step_counter(env))
+    env.append_transform(InitTracker())
     return env
 
 

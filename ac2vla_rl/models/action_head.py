@@ -103,8 +103,8 @@ class DiTBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
         s1, c1, g1, s2, c2, g2 = mod[:, None, :].chunk(6, dim=-1)
-        x = x + g1 * self.attn(_modulate(self.norm1(x), s1, c1), None)
-        return x + g2 * self.mlp(_modulate(self.norm2(x), s2, c2))
+        x = torch.addcmul(x, g1, self.attn(_modulate(self.norm1(x), s1, c1), None))
+        return torch.addcmul(x, g2, self.mlp(_modulate(self.norm2(x), s2, c2)))
 
 
 class DiT(nn.Module):
@@ -232,9 +232,13 @@ class DiffusionActionHead(nn.Module):
             eps = net.denoise(x, mods[k])
             ab = self._acp[t]
             ab_prev = self._acp[ts[k + 1]] if k + 1 < len(ts) else 1.0
-            x0 = (x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)
+            # x0 = (x - sqrt(1 - ab) eps) / sqrt(ab), written with few ops (latency at batch 1)
+            x0 = torch.add(x, eps, alpha=-math.sqrt(1 - ab)).mul_(1 / math.sqrt(ab))
             if cfg.clip_sample:
-                x0 = x0.clamp(-1.0, 1.0)
-                eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
-            x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps if ab_prev < 1 else x0
+                x0 = x0.clamp_(-1.0, 1.0)
+                eps = torch.add(x, x0, alpha=-math.sqrt(ab)).mul_(1 / math.sqrt(1 - ab))
+            if ab_prev < 1:
+                x = torch.add(x0 * math.sqrt(ab_prev), eps, alpha=math.sqrt(1 - ab_prev))
+            else:
+                x = x0
         return x
