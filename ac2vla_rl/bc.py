@@ -57,6 +57,8 @@ __all__ = [
 
 #: where the episode index is looked for, in order (a ``SliceSampler``'s ``traj_key`` first)
 EPISODE_KEYS: tuple = ("episode", "episode_id", "episode_index", ("collector", "traj_ids"))
+#: episode ends, used when no episode index is stored
+END_KEY = ("next", "done")
 TRAIN_FORMAT = "ac2vla_rl.dense_vla"  # a trainer checkpoint is also a policy checkpoint
 TRAIN_VERSION = 1
 
@@ -143,7 +145,7 @@ class BCDataset:
 
         Without ``action_chunk``, chunks come from ``action`` and the episode index
         ``episode_key`` (the buffer sampler's ``traj_key``, else the first of
-        :data:`EPISODE_KEYS` present).
+        :data:`EPISODE_KEYS` present, else episodes split after each ``("next", "done")``).
         """
         frames = source
         sampler_key = None
@@ -157,15 +159,31 @@ class BCDataset:
             return cls(frames)
         keys = [episode_key] if episode_key is not None else [sampler_key, *EPISODE_KEYS]
         keys = [k for k in keys if k is not None and k in frames.keys(include_nested=True)]
-        if not keys or "action" not in frames.keys():
+        if keys:
+            episode = frames.get(keys[0]).reshape(-1)
+        elif episode_key is None and END_KEY in frames.keys(include_nested=True):
+            # no episode index: a new episode starts after every ("next", "done")
+            done = frames.get(END_KEY).reshape(-1).long()
+            episode = torch.cat((done.new_zeros(1), torch.cumsum(done[:-1], 0)))
+        else:
+            episode = None
+        if episode is None or "action" not in frames.keys():
             raise KeyError(
                 "BC data needs action_chunk, or action plus an episode index (one of "
-                f"{EPISODE_KEYS} or episode_key=...); found keys {list(frames.keys(True))}"
+                f"{EPISODE_KEYS}, episode_key=..., or {END_KEY}); found keys "
+                f"{list(frames.keys(True))}"
             )
-        return cls(frames, chunk_indices(frames.get(keys[0]).reshape(-1), chunk_len))
+        return cls(frames, chunk_indices(episode, chunk_len))
 
     def __len__(self) -> int:
         return self.frames.shape[0]
+
+    @property
+    def chunk_len(self) -> int:
+        """Actions per target chunk."""
+        if self.chunk_index is not None:
+            return self.chunk_index.shape[1]
+        return self.frames.get("action_chunk").shape[1]
 
     def get(self, indices: torch.Tensor) -> TensorDict:
         """Samples ``pixels``, ``proprio``, ``task_id``, ``action_chunk`` at ``indices``."""
@@ -345,8 +363,8 @@ def train_bc(
     """Train a :class:`DenseVLA` by behaviour cloning (diffusion ``eps``-MSE on action chunks).
 
     Args:
-        config: model configuration (a new model); ignored when resuming (the checkpoint's is
-            used, and a different one raises ``ValueError``).
+        config: model configuration of a new model (``VLAConfig()`` when None); when resuming,
+            the checkpoint's is used (None accepted; a different one raises ``ValueError``).
         data: a :class:`BCDataset`, a ``ReplayBuffer`` or a ``TensorDict`` of demo frames.
         options: :class:`BCOptions`.
 
@@ -374,22 +392,31 @@ def train_bc(
         (2, True)
     """
     opts = options or BCOptions()
-    dataset = (
-        data
-        if isinstance(data, BCDataset)
-        else BCDataset.from_source(data, chunk_len=(config or VLAConfig()).chunk_len)
-    )
     ckpt = opts.checkpoint_path
-    start, history = 0, []
+    saved = None
     if resume and ckpt is not None and Path(ckpt).is_file():
         saved = read_checkpoint(
-            ckpt, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict", "trainer")
+            ckpt, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict", "trainer", "metadata")
         )
         saved_cfg = VLAConfig.from_dict(dict(saved["config"]))
         if config is not None and config != saved_cfg:
             raise ValueError(f"cannot resume {ckpt!r}: its VLAConfig differs from the one given")
         _check_options(saved["metadata"]["bc_options"], opts, ckpt)
-        model = DenseVLA(saved_cfg, embed_text=False)
+        config = saved_cfg
+    config = VLAConfig() if config is None else config
+    dataset = (
+        data
+        if isinstance(data, BCDataset)
+        else BCDataset.from_source(data, chunk_len=config.chunk_len)
+    )
+    if dataset.chunk_len != config.chunk_len:
+        raise ValueError(
+            f"the data's action chunks hold {dataset.chunk_len} actions; the model predicts "
+            f"chunk_len={config.chunk_len}"
+        )
+    start, history = 0, []
+    if saved is not None:
+        model = DenseVLA(config, embed_text=False)
         model.load_state_dict(saved["state_dict"])
         opt = _make_optimizer(model, opts)
         opt.load_state_dict(saved["trainer"]["optimizer"])

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, SliceSampler
 
 from ac2vla_rl.bc import BCDataset, BCOptions, chunk_indices, random_shift, step_generator, train_bc
 from ac2vla_rl.models import VLAConfig
@@ -76,6 +76,27 @@ def test_chunks_are_consecutive_actions_padded_with_the_last_action_of_the_episo
     assert torch.equal(sample["action_chunk"][2], actions[[4, 4, 4, 4]])
     assert torch.equal(sample["action_chunk"][3], actions[5:9])  # episode 1 starts fresh
     assert chunk_indices(torch.tensor([3, 3, 1]), 2).tolist() == [[0, 1], [1, 1], [2, 2]]
+
+
+def test_memmap_buffer_and_done_flags_give_the_same_chunks(tmp_path):
+    frames = demos(2, 5).storage[:10]
+    rb = ReplayBuffer(storage=LazyMemmapStorage(10, scratch_dir=tmp_path))
+    rb.extend(frames)
+    ref = BCDataset.from_source(frames, chunk_len=4).get(torch.arange(10))["action_chunk"]
+    assert torch.equal(
+        BCDataset.from_source(rb, chunk_len=4).get(torch.arange(10))["action_chunk"], ref
+    )
+    # no episode index: episodes end at ("next", "done")
+    done = (torch.arange(10) % 5 == 4)[:, None]
+    by_done = frames.exclude("episode").set(("next", "done"), done)
+    got = BCDataset.from_source(by_done, chunk_len=4).get(torch.arange(10))["action_chunk"]
+    assert torch.equal(got, ref)
+
+
+def test_chunk_length_must_match_the_model():
+    data = BCDataset.from_source(demos(), chunk_len=5)
+    with pytest.raises(ValueError, match="chunk_len=4"):
+        train_bc(CFG, data, BCOptions(steps=1, progress=False))
 
 
 def test_dataset_without_episode_index_is_refused():

@@ -94,7 +94,7 @@ class DenseVLA(nn.Module):
 
     # -- stages -------------------------------------------------------------------------
     @torch.no_grad()
-    def set_proprio_stats(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-3) -> None:
+    def set_proprio_stats(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-2) -> None:
         """Set the ``proprio`` normalisation (``std`` floored at ``eps``)."""
         self.proprio_mean.copy_(mean.reshape(-1))
         self.proprio_std.copy_(std.reshape(-1).clamp_min(eps))
