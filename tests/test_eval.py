@@ -91,3 +91,12 @@ def test_wilson_interval_matches_known_values():
 def test_evaluate_success_rejects_bad_arguments():
     with pytest.raises(ValueError, match="episodes"):
         evaluate_success(Recorder(), "Lift", episodes=0, seed=0, pixels=False)
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import ac2vla_rl.eval.success
+
+    result = doctest.testmod(ac2vla_rl.eval.success)
+    assert result.failed == 0 and result.attempted > 0

@@ -206,3 +206,30 @@ def test_backbone_is_at_least_85_percent_of_default_dense_flops():
     split = dense_step_flops(VLAConfig(), n_text=VLAConfig().max_text_tokens)
     assert split["backbone"] / split["total"] >= 0.85
     assert split["total"] == sum(v for k, v in split.items() if k != "total")
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "config",
+        "vision",
+        "text",
+        "rope",
+        "backbone",
+        "action_head",
+        "ensemble",
+        "vla",
+        "flops",
+        "checkpoint",
+        "__init__",
+    ],
+)
+def test_docstring_examples_run(module):
+    import doctest
+    import importlib
+
+    mod = importlib.import_module(
+        "ac2vla_rl.models" if module == "__init__" else f"ac2vla_rl.models.{module}"
+    )
+    result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0 and result.attempted > 0

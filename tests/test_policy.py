@@ -186,3 +186,12 @@ def test_mismatched_checkpoint_raises_value_error_naming_the_problem(tmp_path, e
     path = _edited(tmp_path, "bad.pt", edit)
     with pytest.raises(ValueError, match=match):
         DenseVLAPolicy.from_checkpoint(path)
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import ac2vla_rl.policy
+
+    result = doctest.testmod(ac2vla_rl.policy)
+    assert result.failed == 0 and result.attempted > 0

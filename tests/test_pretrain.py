@@ -224,3 +224,15 @@ def test_pretrain_flags_come_from_the_documented_dataclass():
     )
     assert args.steps == 10 and args.eval_tasks == ["Lift", "Door"] and args.threads is None
     assert args.batch_size == pretrain.PretrainArgs().batch_size
+
+
+def test_docstring_examples_run():
+    import doctest
+    import warnings
+
+    import ac2vla_rl.bc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = doctest.testmod(ac2vla_rl.bc)
+    assert result.failed == 0 and result.attempted > 0
