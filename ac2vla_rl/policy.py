@@ -151,6 +151,7 @@ class DenseVLAPolicy(TensorDictModuleBase):
         self.generator: torch.Generator | None = None
         self.reset_noise(seed)
         self._flops_cache: dict[int, float] = {}
+        self.eval()  # a policy acts; training goes through DenseVLA.loss
 
     @property
     def config(self) -> VLAConfig:

@@ -8,7 +8,8 @@
 - :mod:`~ac2vla_rl.models.action_head`: :class:`DiT`, :class:`DiffusionActionHead`;
 - :mod:`~ac2vla_rl.models.ensemble`: :class:`AdaptiveEnsembler`;
 - :mod:`~ac2vla_rl.models.vla`: :class:`DenseVLA`;
-- :mod:`~ac2vla_rl.models.flops`: analytic and measured FLOPs per dense step.
+- :mod:`~ac2vla_rl.models.flops`: analytic and measured FLOPs per dense step;
+- :mod:`~ac2vla_rl.models.checkpoint`: atomic checkpoint writes, checked loads.
 
 Examples:
     >>> from ac2vla_rl.models import DenseVLA, VLAConfig, dense_step_flops
