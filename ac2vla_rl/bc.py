@@ -460,7 +460,7 @@ def train_bc(
                 {"step": done, "loss": float(loss.detach()), "lr": lr, "samples_per_s": rate}
             )
             if bar is not None:
-                bar.set_postfix(loss=f"{float(loss):.4f}", samples_s=f"{rate:.1f}")
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", samples_s=f"{rate:.1f}")
         if opts.eval_every and done % opts.eval_every == 0:
             history.append({"step": done, **_closed_loop(model, opts, evaluate)})
             model.train()
@@ -483,7 +483,12 @@ def _closed_loop(model: DenseVLA, opts: BCOptions, evaluate) -> dict[str, float]
 
         def evaluate(policy, task, episodes, seed):
             return evaluate_success(
-                policy, task, episodes=episodes, seed=seed, max_steps=opts.eval_max_steps
+                policy,
+                task,
+                episodes=episodes,
+                seed=seed,
+                image_size=model.config.image_size,
+                max_steps=opts.eval_max_steps,
             )
 
     rng = _rng_state()
