@@ -26,15 +26,19 @@ from ac2vla_rl.models import VLAConfig, dense_step_flops, measure_flops
 from ac2vla_rl.policy import DenseVLAPolicy
 
 
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int) -> float:
+def median_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int) -> dict[str, float]:
+    """Median latency (ms) of each function, timed round-robin so that load from other
+    processes (the machine may be shared) falls on all stages alike."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) * 1e3 for name, t in times.items()}
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -48,7 +52,9 @@ def parse_overrides(items: list[str]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
-    parser.add_argument("--repeats", type=int, default=50, help="timed repeats per measurement")
+    parser.add_argument(
+        "--repeats", type=int, default=50, help="timed rounds (each stage once per round)"
+    )
     parser.add_argument("--warmup", type=int, default=10, help="untimed repeats first")
     parser.add_argument("--task-id", type=int, default=2, help="task id (sets the text length)")
     parser.add_argument("--checkpoint", default=None, help="policy checkpoint (else random init)")
@@ -86,9 +92,9 @@ def main() -> None:
             "vision": lambda: model.encode_vision(pixels),
             "backbone": lambda: model.backbone(tokens, positions, kpm),
             "head": lambda: model.sample_actions(z, g),
+            "step": lambda: policy(td.clone()),
         }
-        lat = {name: median_ms(fn, args.repeats, args.warmup) for name, fn in stages.items()}
-        lat["step"] = median_ms(lambda: policy(td.clone()), args.repeats, args.warmup)
+        lat = median_ms(stages, args.repeats, args.warmup)
         lat["other"] = max(0.0, lat["step"] - lat["vision"] - lat["backbone"] - lat["head"])
 
         counted = {
