@@ -48,8 +48,10 @@ __all__ = [
     "BCDataset",
     "BCOptions",
     "BCResult",
+    "END_KEY",
     "EPISODE_KEYS",
     "chunk_indices",
+    "options_from_dict",
     "random_shift",
     "step_generator",
     "train_bc",
@@ -243,6 +245,8 @@ class BCOptions:
     log_every: int = 10
     #: show a tqdm progress bar
     progress: bool = True
+    #: device to train on ("cpu", "cuda", ...); batches are drawn on the CPU and moved there
+    device: str = "cpu"
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -344,7 +348,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "shift_pixels",
         "steps",
     ):
-        if saved.get(name) != getattr(opts, name):
+        if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
                 f"cannot resume {path!r}: option {name}={getattr(opts, name)!r} differs from the "
                 f"checkpoint's {saved.get(name)!r}"
@@ -418,6 +422,7 @@ def train_bc(
     if saved is not None:
         model = DenseVLA(config, embed_text=False)
         model.load_state_dict(saved["state_dict"])
+        model.to(opts.device)
         opt = _make_optimizer(model, opts)
         opt.load_state_dict(saved["trainer"]["optimizer"])
         start = int(saved["trainer"]["step"])
@@ -427,6 +432,7 @@ def train_bc(
         torch.manual_seed(opts.seed)
         model = DenseVLA(config, instructions)
         model.set_proprio_stats(*dataset.proprio_stats())
+        model.to(opts.device)
         opt = _make_optimizer(model, opts)
     model.train()
 
@@ -441,6 +447,7 @@ def train_bc(
         gen = step_generator(opts.seed, step)
         batch = dataset.get(torch.randint(0, n, (opts.batch_size,), generator=gen))
         batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
+        batch = batch.to(opts.device)
         lr = _lr_at(opts, step)
         for group in opt.param_groups:
             group["lr"] = lr

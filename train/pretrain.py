@@ -55,6 +55,8 @@ class PretrainArgs:
     eval_tasks: list[str] = field(default_factory=lambda: ["Lift"])
     #: episodes per task of the success check
     eval_episodes: int = 5
+    #: device to train on ("cpu", "cuda")
+    device: str = "cpu"
     #: VLAConfig overrides as JSON, e.g. '{"n_layers": 6}'
     model: str = "{}"
 
@@ -111,6 +113,7 @@ def main(argv: list[str] | None = None) -> None:
         eval_every=args.eval_every,
         eval_tasks=list(args.eval_tasks),
         eval_episodes=args.eval_episodes,
+        device=args.device,
     )
     result = train_bc(config, data, options)
     from ac2vla_rl.policy import DenseVLAPolicy
