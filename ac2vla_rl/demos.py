@@ -1,0 +1,765 @@
+"""Scripted-expert demonstrations: collection, a crash-safe store, and loading for training.
+
+A demonstration store is a folder:
+
+- ``demos.json``: the metadata, the source of truth (format version, frame keys with shapes and
+  dtypes, committed frame count, one record per episode, per-task counts and failures). It is
+  rewritten atomically (temporary file, ``fsync``, :func:`os.replace`) after every episode.
+- ``storage/`` (or ``storage-<n>/`` after the capacity grew): a
+  :class:`~torchrl.data.LazyMemmapStorage` of frames, one row per environment step:
+
+  ========================  ===========================  ======================================
+  key                       dtype, shape                 meaning
+  ========================  ===========================  ======================================
+  ``pixels``                uint8 ``[3, H, W]``          camera image (when collected)
+  ``proprio``               float32 ``[9]``              see :class:`~ac2vla_rl.envs.RobosuiteEnv`
+  ``action``                float32 ``[7]``              the expert's action
+  ``task_id``               int64 ``[1]``                the task
+  ``expert_phase``          int64 ``[1]``                :class:`~ac2vla_rl.envs.experts.Phase`
+  ``episode``               int64 ``[]``                 episode index in the store (traj key)
+  ``step``                  int64 ``[]``                 step index in the episode
+  ``("next", "reward")``    float32 ``[1]``              robosuite's reward
+  ``("next", "success")``   bool ``[1]``                 the step reached the task's goal
+  ``("next", "done")``      bool ``[1]``                 last step of the episode
+  ``("next", "terminated")``bool ``[1]``                 ended by success
+  ``("next", "truncated")`` bool ``[1]``                 ended by the horizon (never, see below)
+  ========================  ===========================  ======================================
+
+Only successful episodes are stored: failed ones are counted in the metadata and dropped.
+Episodes are written whole; frames past the committed count (an episode in flight when the
+process died) are discarded when the store is reopened.
+
+Examples:
+    >>> import tempfile
+    >>> from ac2vla_rl.demos import collect_demos, load_demos
+    >>> out = tempfile.mkdtemp()
+    >>> summary = collect_demos(out, tasks=["Lift"], episodes_per_task=2, image_size=32,
+    ...     progress=False)
+    >>> summary["tasks"]["Lift"]["episodes"]
+    2
+    >>> rb = load_demos(out, batch_size=8, slice_len=4)
+    >>> rb.sample()["pixels"].shape
+    torch.Size([8, 3, 32, 32])
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
+from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
+
+from ac2vla_rl.envs.tasks import get_task, task_names
+
+__all__ = [
+    "FORMAT_VERSION",
+    "FRAME_KEYS",
+    "METADATA_FILE",
+    "DemoStore",
+    "collect_demos",
+    "load_demos",
+    "read_metadata",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Version of the store layout; :func:`load_demos` refuses other versions.
+FORMAT_VERSION = 1
+#: Name of the metadata file in a store folder.
+METADATA_FILE = "demos.json"
+#: Keys of every stored frame (``pixels`` too when collected with images).
+FRAME_KEYS: tuple = (
+    "proprio",
+    "action",
+    "task_id",
+    "expert_phase",
+    "episode",
+    "step",
+    ("next", "reward"),
+    ("next", "success"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+)
+_FORMAT_NAME = "ac2vla_rl.demos"
+_CHUNK = 2048  # frames copied at a time when the storage grows
+
+
+def _key_name(key: str | tuple) -> str:
+    return ".".join(key) if isinstance(key, tuple) else key
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):  # not every file system lets a folder be fsync'ed
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves either the old or the new file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The metadata (``demos.json``) of a demonstration store, checked for the format version.
+
+    Raises:
+        FileNotFoundError: ``path`` is not a folder or holds no ``demos.json``.
+        ValueError: the file is not a demonstration store's metadata, or has another format
+            version.
+
+    Examples:
+        >>> import tempfile
+        >>> from ac2vla_rl.demos import read_metadata
+        >>> read_metadata(tempfile.mkdtemp())
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: ...
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise FileNotFoundError(
+            f"no demonstration store at {str(root)!r}: expected a folder written by "
+            f"train/collect.py holding {METADATA_FILE}"
+        )
+    file = root / METADATA_FILE
+    if not file.is_file():
+        raise FileNotFoundError(
+            f"{str(root)!r} holds no {METADATA_FILE}: expected a demonstration store written by "
+            "train/collect.py (an interrupted first run may have committed no episode yet)"
+        )
+    try:
+        meta = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{file} is not valid JSON: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != _FORMAT_NAME:
+        raise ValueError(
+            f"{file} is not a demonstration store's metadata (format {_FORMAT_NAME!r})"
+        )
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{file} has format_version {meta.get('format_version')!r}; this version of "
+            f"ac2vla_rl reads format_version {FORMAT_VERSION} (re-collect the demonstrations)"
+        )
+    return meta
+
+
+class DemoStore:
+    """An append-only, crash-safe store of whole demonstration episodes.
+
+    Opening an existing store reloads it (and discards frames of an episode that was being
+    written when a previous process died); opening a folder without ``demos.json`` starts an
+    empty one. Each :meth:`append` writes an episode's frames to the memory-mapped storage,
+    then commits the metadata atomically: a crash loses at most the episode being written.
+
+    Args:
+        path: the store folder (created if missing).
+        pixels_shape: shape of the ``pixels`` frames (``(3, H, W)``), ``None`` to store none.
+            An existing store must match.
+        readonly: open an existing store for reading only.
+
+    Raises:
+        FileNotFoundError: ``readonly`` and no store at ``path``.
+        ValueError: an existing store with another format version or ``pixels_shape``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from ac2vla_rl.demos import DemoStore
+        >>> store = DemoStore(tempfile.mkdtemp(), pixels_shape=None)
+        >>> T = 3
+        >>> episode = TensorDict({
+        ...     "proprio": torch.zeros(T, 9), "action": torch.zeros(T, 7),
+        ...     "task_id": torch.zeros(T, 1, dtype=torch.int64),
+        ...     "expert_phase": torch.zeros(T, 1, dtype=torch.int64),
+        ...     ("next", "reward"): torch.zeros(T, 1),
+        ...     ("next", "success"): torch.tensor([[False], [False], [True]]),
+        ...     ("next", "done"): torch.tensor([[False], [False], [True]]),
+        ...     ("next", "terminated"): torch.tensor([[False], [False], [True]]),
+        ...     ("next", "truncated"): torch.zeros(T, 1, dtype=torch.bool)}, [T])
+        >>> store.append(episode, task="Lift", capacity_hint=100)
+        0
+        >>> store.frames, store.task_counts()["Lift"]["episodes"]
+        (3, 1)
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        pixels_shape: Sequence[int] | None = None,
+        readonly: bool = False,
+    ):
+        self.path = Path(path)
+        self.readonly = bool(readonly)
+        self.discarded_frames = 0
+        self._storage: LazyMemmapStorage | None = None
+        if (self.path / METADATA_FILE).is_file() or readonly:
+            self.meta = read_metadata(self.path)
+            stored = self.meta["pixels_shape"]
+            if not readonly and (None if stored is None else list(stored)) != (
+                None if pixels_shape is None else list(pixels_shape)
+            ):
+                raise ValueError(
+                    f"the store at {str(self.path)!r} holds pixels of shape {stored}; this run "
+                    f"would write {None if pixels_shape is None else list(pixels_shape)} "
+                    "(use the same --image-size, or another output folder)"
+                )
+            self._open_storage()
+        else:
+            if readonly:  # pragma: no cover - read_metadata raised already
+                raise FileNotFoundError(self.path)
+            self.path.mkdir(parents=True, exist_ok=True)
+            self._remove_stray_storages(keep=None)
+            self.meta = {
+                "format": _FORMAT_NAME,
+                "format_version": FORMAT_VERSION,
+                "pixels_shape": None if pixels_shape is None else [int(s) for s in pixels_shape],
+                "keys": {},
+                "storage_dir": None,
+                "capacity": 0,
+                "frames": 0,
+                "episodes": [],
+                "tasks": {},
+                "runs": [],
+            }
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def frames(self) -> int:
+        """Committed frames."""
+        return int(self.meta["frames"])
+
+    @property
+    def num_episodes(self) -> int:
+        """Committed episodes."""
+        return len(self.meta["episodes"])
+
+    @property
+    def frame_keys(self) -> list:
+        """The keys of a stored frame."""
+        return (["pixels"] if self.meta["pixels_shape"] is not None else []) + list(FRAME_KEYS)
+
+    def task_counts(self) -> dict[str, dict[str, int]]:
+        """Per task: committed ``episodes`` and ``frames``, expert ``attempts`` and ``failures``."""
+        return {name: dict(counts) for name, counts in self.meta["tasks"].items()}
+
+    def _task_entry(self, task: str) -> dict[str, int]:
+        return self.meta["tasks"].setdefault(
+            task, {"episodes": 0, "frames": 0, "attempts": 0, "failures": 0}
+        )
+
+    @property
+    def storage(self) -> LazyMemmapStorage | None:
+        """The frames' :class:`~torchrl.data.LazyMemmapStorage` (``None`` while empty)."""
+        return self._storage
+
+    # -- storage files ----------------------------------------------------------------------
+    def _storage_path(self, name: str) -> Path:
+        return self.path / name
+
+    def _remove_stray_storages(self, keep: str | None) -> None:
+        """Delete storage folders the metadata does not point to (left by a crash)."""
+        for child in self.path.iterdir():
+            if child.is_dir() and child.name.startswith("storage") and child.name != keep:
+                shutil.rmtree(child, ignore_errors=True)
+        with contextlib.suppress(FileNotFoundError):
+            (self.path / (METADATA_FILE + ".tmp")).unlink()
+
+    def _open_storage(self) -> None:
+        name = self.meta["storage_dir"]
+        if not self.readonly:
+            self._remove_stray_storages(keep=name)
+        if name is None:
+            return
+        folder = self._storage_path(name)
+        if not folder.is_dir():
+            raise ValueError(
+                f"{METADATA_FILE} in {str(self.path)!r} names the storage folder {name!r}, "
+                "which is missing"
+            )
+        storage = LazyMemmapStorage(self.meta["capacity"], scratch_dir=folder)
+        storage.loads(folder)
+        data = storage._storage
+        missing = [_key_name(k) for k in self.frame_keys if k not in data.keys(include_nested=True)]
+        if missing:
+            raise ValueError(
+                f"the storage in {str(folder)!r} lacks the keys {missing} its metadata lists"
+            )
+        # The committed count is the metadata's; anything written past it is an episode that
+        # was in flight when a previous process died.
+        frames = self.frames
+        tail = data["episode"][frames:]
+        partial_frames = int((tail >= 0).sum())
+        if partial_frames:
+            self.discarded_frames = partial_frames
+            logger.warning(
+                "discarding %d frames of an uncommitted episode in %s", partial_frames, folder
+            )
+            if not self.readonly:
+                data["episode"][frames:] = -1
+        storage._len = frames  # the store's metadata, not torchrl's checkpoint, owns the length
+        self._storage = storage
+
+    def _new_storage(self, capacity: int, example: TensorDictBase) -> tuple[str, LazyMemmapStorage]:
+        index = 0
+        while self._storage_path("storage" if index == 0 else f"storage-{index}").exists():
+            index += 1
+        name = "storage" if index == 0 else f"storage-{index}"
+        storage = LazyMemmapStorage(capacity, scratch_dir=self._storage_path(name))
+        storage.set(0, example[0])  # lazily allocates every key for `capacity` frames
+        storage._storage["episode"].fill_(-1)  # marks unwritten rows (partial-tail detection)
+        storage._len = 0
+        return name, storage
+
+    def _ensure_capacity(self, needed: int, example: TensorDictBase) -> None:
+        if self._storage is not None and needed <= self.meta["capacity"]:
+            return
+        capacity = max(int(needed), 2 * int(self.meta["capacity"]))
+        name, storage = self._new_storage(capacity, example)
+        old = self._storage
+        for start in range(0, self.frames, _CHUNK):
+            stop = min(start + _CHUNK, self.frames)
+            storage.set(torch.arange(start, stop), old.get(torch.arange(start, stop)))
+        storage.dumps(self._storage_path(name))
+        previous = self.meta["storage_dir"]
+        self.meta.update(storage_dir=name, capacity=capacity)
+        self.meta["keys"] = {
+            _key_name(k): {"shape": list(example[0][k].shape), "dtype": str(example[k].dtype)}
+            for k in self.frame_keys
+        }
+        _write_json_atomic(self.path / METADATA_FILE, self.meta)
+        self._storage = storage
+        if previous is not None:
+            shutil.rmtree(self._storage_path(previous), ignore_errors=True)
+
+    # -- writing ----------------------------------------------------------------------------
+    def _check_writable(self) -> None:
+        if self.readonly:
+            raise RuntimeError(f"the store at {str(self.path)!r} was opened read-only")
+
+    def append(
+        self,
+        episode: TensorDictBase,
+        *,
+        task: str,
+        capacity_hint: int = 0,
+        info: dict[str, Any] | None = None,
+    ) -> int:
+        """Store one whole episode (a ``[T]`` tensordict with :data:`FRAME_KEYS`); commit.
+
+        ``episode`` and ``step`` are filled in here. ``capacity_hint`` is the number of frames
+        the storage should have room for (it grows when full). Returns the episode index.
+        """
+        self._check_writable()
+        length = int(episode.shape[0])
+        if episode.ndim != 1 or length == 0:
+            raise ValueError(f"an episode is a non-empty [T] tensordict, got {episode.shape}")
+        index = self.num_episodes
+        frames = episode.select(
+            *[k for k in self.frame_keys if k not in ("episode", "step")], strict=False
+        )
+        frames = frames.clone(False)
+        frames.set("episode", torch.full((length,), index, dtype=torch.int64))
+        frames.set("step", torch.arange(length, dtype=torch.int64))
+        missing = [_key_name(k) for k in self.frame_keys if k not in frames.keys(True)]
+        if missing:
+            raise ValueError(f"the episode lacks the keys {missing}")
+        start = self.frames
+        self._ensure_capacity(max(start + length, int(capacity_hint)), frames)
+        self._storage.set(torch.arange(start, start + length), frames)
+        # commit: data first (memmap pages reach the file), then the metadata atomically
+        self._storage.dumps(self._storage_path(self.meta["storage_dir"]))
+        record = {"episode": index, "task": task, "start": start, "length": length}
+        record.update(info or {})
+        self.meta["episodes"].append(record)
+        self.meta["frames"] = start + length
+        entry = self._task_entry(task)
+        entry["episodes"] += 1
+        entry["frames"] += length
+        entry["attempts"] += 1
+        _write_json_atomic(self.path / METADATA_FILE, self.meta)
+        return index
+
+    def record_failure(self, task: str) -> None:
+        """Count a failed (dropped) expert episode of ``task``; commit the count."""
+        self._check_writable()
+        entry = self._task_entry(task)
+        entry["attempts"] += 1
+        entry["failures"] += 1
+        _write_json_atomic(self.path / METADATA_FILE, self.meta)
+
+    def record_run(self, run: dict[str, Any]) -> None:
+        """Append a run summary to the metadata's ``runs``; commit."""
+        self._check_writable()
+        self.meta["runs"].append(run)
+        _write_json_atomic(self.path / METADATA_FILE, self.meta)
+
+    # -- reading ----------------------------------------------------------------------------
+    def replay_buffer(
+        self,
+        *,
+        batch_size: int | None = None,
+        slice_len: int | None = None,
+        num_slices: int | None = None,
+        strict_length: bool = False,
+        **kwargs: Any,
+    ) -> ReplayBuffer:
+        """A read-only :class:`~torchrl.data.ReplayBuffer` over the committed frames.
+
+        Its :class:`~torchrl.data.SliceSampler` draws sub-trajectories of ``slice_len`` frames
+        (or ``num_slices`` per batch) that never cross an episode boundary (``traj_key`` is
+        ``"episode"``); ``strict_length=False`` lets episodes shorter than ``slice_len`` give
+        shorter slices. ``kwargs`` go to the ``ReplayBuffer``.
+        """
+        if self._storage is None or self.frames == 0:
+            raise ValueError(f"the store at {str(self.path)!r} holds no episode yet")
+        if (slice_len is None) == (num_slices is None):
+            slice_len = 1 if num_slices is None else None
+        sampler = SliceSampler(
+            slice_len=slice_len,
+            num_slices=num_slices,
+            traj_key="episode",
+            strict_length=strict_length,
+            truncated_key=None,
+            cache_values=True,
+        )
+        return ReplayBuffer(
+            storage=self._storage,
+            sampler=sampler,
+            writer=ImmutableDatasetWriter(),
+            batch_size=batch_size,
+            **kwargs,
+        )
+
+
+def load_demos(
+    path: str | os.PathLike,
+    *,
+    batch_size: int | None = None,
+    slice_len: int | None = None,
+    num_slices: int | None = None,
+    strict_length: bool = False,
+    required_keys: Iterable[str | tuple] = ("pixels",),
+    **kwargs: Any,
+) -> ReplayBuffer:
+    """Open a demonstration store for training: a read-only, slice-sampling replay buffer.
+
+    Args:
+        path: the store folder (``--out`` of ``train/collect.py``).
+        batch_size: frames per :meth:`~torchrl.data.ReplayBuffer.sample`.
+        slice_len: frames per sub-trajectory (``batch_size`` must be a multiple of it).
+        num_slices: or, sub-trajectories per batch.
+        strict_length: drop episodes shorter than ``slice_len`` instead of sampling shorter
+            slices from them.
+        required_keys: frame keys training needs beyond :data:`FRAME_KEYS` (``pixels`` by
+            default; pass ``()`` for a store collected without images).
+        kwargs: more :class:`~torchrl.data.ReplayBuffer` arguments (``prefetch``, ...).
+
+    Raises:
+        FileNotFoundError: no folder, or no ``demos.json`` in it.
+        ValueError: another format version, a key missing, or no episode stored.
+
+    Examples:
+        >>> from ac2vla_rl.demos import load_demos
+        >>> load_demos("/nonexistent/folder")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: no demonstration store at '/nonexistent/folder': ...
+    """
+    store = DemoStore(path, readonly=True)
+    keys = {_key_name(k) for k in store.frame_keys}
+    missing = [_key_name(k) for k in required_keys if _key_name(k) not in keys]
+    if missing:
+        raise ValueError(
+            f"the store at {str(path)!r} has no {missing} (it holds {sorted(keys)}); "
+            "collect with images (no --dry-run) or pass required_keys=()"
+        )
+    rb = store.replay_buffer(
+        batch_size=batch_size,
+        slice_len=slice_len,
+        num_slices=num_slices,
+        strict_length=strict_length,
+        **kwargs,
+    )
+    rb.metadata = store.meta  # type: ignore[attr-defined]
+    return rb
+
+
+# ------------------------------------------------------------------------------------------
+# collection
+# ------------------------------------------------------------------------------------------
+def _expert_env(
+    task: str, image_size: int, pixels: bool, noise_seed: int, env_kwargs: dict[str, Any]
+):
+    """Env factory run in each collector worker (module level, so spawn can pickle it)."""
+    torch.set_num_threads(1)
+    from ac2vla_rl.envs.experts import make_expert_env
+
+    return make_expert_env(
+        task, seed=noise_seed, image_size=image_size, pixels=pixels, **env_kwargs
+    )
+
+
+def _run_seed(seed: int, task: str, attempts: int) -> int:
+    """Env seed of a collection run: differs per task and per resumed run (fresh episodes)."""
+    digest = hashlib.blake2b(f"{seed}/{task}/{attempts}".encode(), digest_size=4).digest()
+    return int.from_bytes(digest, "little") & 0x7FFFFFFF
+
+
+def _episodes(
+    task: str,
+    *,
+    image_size: int,
+    pixels: bool,
+    workers: int,
+    seed: int,
+    noise: float,
+    run_seed: int,
+    env_kwargs: dict[str, Any],
+) -> Iterable[TensorDictBase]:
+    """Complete expert trajectories of ``task`` from a TorchRL collector, one at a time."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    from ac2vla_rl.envs.experts import ScriptedExpert
+
+    env_fn = partial(_expert_env, task, image_size, pixels, seed, env_kwargs)
+    policy = ScriptedExpert(task, noise=noise, seed=seed)
+    common = dict(
+        total_frames=-1,
+        trajs_per_batch=1,
+        traj_format="cat",
+        auto_register_policy_transforms=False,
+    )
+    if workers == 1:
+        collector = Collector(env_fn, policy, frames_per_batch=64, **common)
+    else:
+        collector = MultiSyncCollector(
+            [env_fn] * workers, policy, frames_per_batch=32 * workers, **common
+        )
+    try:
+        collector.set_seed(run_seed)
+        for batch in collector:
+            yield batch.reshape(-1)
+    finally:
+        collector.shutdown()
+
+
+def _frames_of(trajectory: TensorDictBase, pixels: bool) -> TensorDictBase:
+    keys = [k for k in FRAME_KEYS if k not in ("episode", "step")]
+    if pixels:
+        keys.append("pixels")
+    return trajectory.select(*keys)
+
+
+def collect_demos(
+    out_dir: str | os.PathLike | None,
+    *,
+    tasks: Sequence[str] | None = None,
+    episodes_per_task: int = 50,
+    image_size: int = 84,
+    workers: int = 1,
+    seed: int = 0,
+    noise: float = 0.5,
+    dry_run: bool = False,
+    progress: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+    on_commit: Callable[[str, int], None] | None = None,
+) -> dict[str, Any]:
+    """Collect ``episodes_per_task`` successful expert demonstrations per task into a store.
+
+    Runs :class:`~ac2vla_rl.envs.experts.ScriptedExpert` in a TorchRL collector
+    (:class:`~torchrl.collectors.Collector`, or a
+    :class:`~torchrl.collectors.MultiSyncCollector` of ``workers`` env processes), drops and
+    counts failed episodes, and appends successful ones to the :class:`DemoStore` at
+    ``out_dir``. Resumable: tasks already holding enough episodes are skipped, the others are
+    topped up (with fresh env seeds). Writes ``summary.json`` in ``out_dir``.
+
+    Args:
+        out_dir: the store folder (ignored by a dry run).
+        tasks: registered task names; all of them by default.
+        episodes_per_task: successful episodes wanted per task (in total, over resumed runs).
+        image_size: camera image size in pixels.
+        workers: env processes (``1``: the env runs in this process).
+        seed: base seed of the env placements and of the expert noise.
+        noise: expert noise scale (see :class:`~ac2vla_rl.envs.experts.ScriptedExpert`).
+        dry_run: run ``episodes_per_task`` expert episodes per task without images and without
+            storing anything; report the expert's success rate.
+        progress: show a tqdm progress bar.
+        env_kwargs: more :class:`~ac2vla_rl.envs.RobosuiteEnv` arguments (``placement``,
+            ``horizon``, ...).
+        on_commit: called as ``on_commit(task, episode_index)`` after each committed episode
+            (tests use it to simulate interruptions).
+
+    Returns:
+        The summary of this run: ``episodes`` and ``frames`` stored (a dry run: run),
+        ``env_frames`` simulated (failed episodes too), ``wall_time_s``, ``frames_per_s``
+        (simulated frames per second, env start-up included), ``steady_frames_per_s`` (the
+        same past each task's first episode, start-up excluded) and, per task in ``tasks``,
+        ``episodes``/``frames``/``attempts``/``failures``/``success_rate`` (the store's totals
+        over all runs; a dry run's own counts).
+
+    Raises:
+        KeyError: an unknown task.
+        ValueError: bad counts, or an existing store with another image size.
+
+    Examples:
+        >>> from ac2vla_rl.demos import collect_demos
+        >>> s = collect_demos(None, tasks=["Door"], episodes_per_task=2, dry_run=True,
+        ...     progress=False)
+        >>> s["tasks"]["Door"]["success_rate"]
+        1.0
+    """
+    tasks = list(task_names() if tasks is None else tasks)
+    for t in tasks:
+        get_task(t)
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not dry_run and out_dir is None:
+        raise ValueError("collect_demos needs an out_dir (or dry_run=True)")
+    pixels = not dry_run
+    store = None if dry_run else DemoStore(out_dir, pixels_shape=(3, image_size, image_size))
+    if store is not None and store.discarded_frames:
+        logger.warning("discarded %d frames of a partial episode", store.discarded_frames)
+
+    def remaining(task: str) -> int:
+        if store is None:
+            return episodes_per_task
+        return max(0, episodes_per_task - store.task_counts().get(task, {}).get("episodes", 0))
+
+    todo = {t: remaining(t) for t in tasks}
+    dry_counts = {t: {"episodes": 0, "frames": 0, "attempts": 0, "failures": 0} for t in tasks}
+    env_frames = run_frames = run_episodes = steady_frames = 0
+    steady_time = 0.0
+    started = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=sum(todo.values()), unit="ep", desc="demos", dynamic_ncols=True)
+    try:
+        for task in tasks:
+            if todo[task] == 0:
+                continue
+            counts = dry_counts[task] if store is None else store.task_counts().get(task, {})
+            run_seed = _run_seed(seed, task, int(counts.get("attempts", 0)))
+            horizon = get_task(task).horizon
+            wanted = todo[task]
+            done = 0
+            last_arrival: float | None = None
+            trajectories = _episodes(
+                task,
+                image_size=image_size,
+                pixels=pixels,
+                workers=workers,
+                seed=seed,
+                noise=noise,
+                run_seed=run_seed,
+                env_kwargs=dict(env_kwargs or {}),
+            )
+            with contextlib.closing(trajectories):  # shuts the collector down on any exit
+                for trajectory in trajectories:
+                    length = int(trajectory.shape[0])
+                    success = bool(trajectory["next", "success"].any())
+                    env_frames += length
+                    now = time.perf_counter()
+                    if last_arrival is not None:  # the first episode pays the env start-up
+                        steady_frames += length
+                        steady_time += now - last_arrival
+                    last_arrival = now
+                    if store is None:
+                        c = dry_counts[task]
+                        c["attempts"] += 1
+                        c["frames"] += length
+                        c["episodes" if success else "failures"] += 1
+                        done += 1
+                    elif success:
+                        hint = store.frames + sum(todo[t] for t in tasks) * horizon
+                        index = store.append(
+                            _frames_of(trajectory, pixels), task=task, capacity_hint=hint
+                        )
+                        todo[task] -= 1
+                        done += 1
+                        run_episodes += 1
+                        run_frames += length
+                        if on_commit is not None:
+                            on_commit(task, index)
+                    else:
+                        store.record_failure(task)
+                    if bar is not None:
+                        c = dry_counts[task] if store is None else store.task_counts()[task]
+                        rate = c["attempts"] and (c["attempts"] - c["failures"]) / c["attempts"]
+                        bar.set_postfix(
+                            task=task,
+                            ok=f"{rate:.0%}",
+                            fps=f"{env_frames / (time.perf_counter() - started):.0f}",
+                        )
+                        bar.update(1 if (success or store is None) else 0)
+                    if done >= wanted:
+                        break
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - started
+    if store is None:
+        per_task = dry_counts
+        run_episodes = sum(c["attempts"] for c in per_task.values())
+        run_frames = env_frames
+    else:
+        per_task = {t: store.task_counts().get(t, dict.fromkeys(dry_counts[t], 0)) for t in tasks}
+    summary: dict[str, Any] = {
+        "dry_run": bool(dry_run),
+        "episodes": run_episodes,
+        "frames": run_frames,
+        "env_frames": env_frames,
+        "wall_time_s": round(wall, 3),
+        "frames_per_s": round(env_frames / wall, 2) if wall > 0 else math.nan,
+        "steady_frames_per_s": round(steady_frames / steady_time, 2) if steady_time else None,
+        "workers": workers,
+        "image_size": image_size if pixels else None,
+        "seed": seed,
+        "noise": noise,
+        "tasks": {
+            t: {
+                **c,
+                "success_rate": round((c["attempts"] - c["failures"]) / c["attempts"], 4)
+                if c["attempts"]
+                else None,
+            }
+            for t, c in per_task.items()
+        },
+    }
+    if store is not None:
+        summary["store"] = {
+            "path": str(store.path),
+            "episodes": store.num_episodes,
+            "frames": store.frames,
+            "discarded_frames": store.discarded_frames,
+        }
+        store.record_run({k: v for k, v in summary.items() if k != "store"})
+        _write_json_atomic(store.path / "summary.json", summary)
+    return summary
