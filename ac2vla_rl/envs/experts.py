@@ -19,7 +19,7 @@ Examples:
     >>> from ac2vla_rl.envs import RobosuiteEnv
     >>> from ac2vla_rl.envs.experts import ScriptedExpert
     >>> env = RobosuiteEnv("Lift", pixels=False)
-    >>> env.set_seed(0)
+    >>> _ = env.set_seed(0)
     >>> td = env.rollout(150, ScriptedExpert("Lift"), break_when_any_done=True)
     >>> bool(td["next", "success"].any())
     True
@@ -215,7 +215,10 @@ def _to_action(cmd: _Command, obs: _Obs, noise: _Noise) -> np.ndarray:
     norm = float(np.linalg.norm(pos))
     if norm > speed:
         pos *= speed / norm
-    rot = np.clip(_rotvec(cmd.target_rot() @ obs.rot.T) / _ROT_SCALE, -1.0, 1.0)
+    rot = _rotvec(cmd.target_rot() @ obs.rot.T) / _ROT_SCALE
+    peak = float(np.abs(rot).max())
+    if peak > 1.0:  # scale (not clip) so the rotation axis is kept
+        rot /= peak
     return np.concatenate([np.clip(pos, -1.0, 1.0), rot, [cmd.grip]])
 
 
@@ -390,7 +393,7 @@ def _plan_pick_place_can(obs: _Obs, noise: _Noise) -> _Command:
         goal = np.array([*(_CAN_GOAL_XY + 0.8 * noise.place), _CAN_REST_Z])
         # the can is dropped from a few centimetres (the arm is near its reach down there)
         return _carry_to(
-            obs, can, goal, carry_z=_CAN_CARRY_Z, release_dz=0.045, yaw=yaw, xy_tol=0.01, push=0.02
+            obs, can, goal, carry_z=_CAN_CARRY_Z, release_dz=0.045, yaw=yaw, xy_tol=0.02, push=0.02
         )
     if _can_in_goal(can):
         return _retreat(obs)
@@ -464,6 +467,10 @@ def _plan_door(obs: _Obs, noise: _Noise) -> _Command:
     if depth > -0.04 and not in_line:
         # beside or behind the bar's front: back off toward the robot before lining up
         return _Command(Phase.RETREAT, obs.eef - toward * 0.05, 0.0, _OPEN, 0.5, rot)
+    if rot_err > 0.5:
+        # turn the gripper horizontal before moving: turning on the way can run the wrist into
+        # its joint limit when the door stands close to the robot
+        return _Command(Phase.APPROACH, obs.eef.copy(), 0.0, _OPEN, rot=rot)
     return _Command(Phase.APPROACH, pregrasp, 0.0, _OPEN, rot=rot)
 
 
@@ -578,7 +585,7 @@ class ScriptedExpert(TensorDictModuleBase):
         >>> from ac2vla_rl.envs.experts import ScriptedExpert, make_expert_env
         >>> expert = ScriptedExpert("Door", noise=0.5, seed=1)
         >>> env = make_expert_env("Door", seed=1, pixels=False)
-        >>> env.set_seed(3)
+        >>> _ = env.set_seed(3)
         >>> td = env.rollout(200, expert, break_when_any_done=True)
         >>> td["action"].shape[-1], bool(td["next", "success"][-1])
         (7, True)
