@@ -556,8 +556,16 @@ def _episodes(
     if workers == 1:
         collector = Collector(env_fn, policy, frames_per_batch=64, **common)
     else:
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
         collector = MultiSyncCollector(
-            [env_fn] * workers, policy, frames_per_batch=32 * workers, **common
+            [env_fn] * workers,
+            policy,
+            frames_per_batch=32 * workers,
+            # the expert has no weights to update; atomic=True is torchrl 0.16's default and
+            # silences 0.15's FutureWarning
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common,
         )
     try:
         collector.set_seed(run_seed)
@@ -617,7 +625,8 @@ def collect_demos(
         The summary of this run: ``episodes`` and ``frames`` stored (a dry run: run),
         ``env_frames`` simulated (failed episodes too), ``wall_time_s``, ``frames_per_s``
         (simulated frames per second, env start-up included), ``steady_frames_per_s`` (the
-        same past each task's first episode, start-up excluded) and, per task in ``tasks``,
+        same once every worker delivered its first episode: start-up excluded, slightly
+        optimistic for several workers) and, per task in ``tasks``,
         ``episodes``/``frames``/``attempts``/``failures``/``success_rate`` (the store's totals
         over all runs; a dry run's own counts).
 
@@ -670,7 +679,8 @@ def collect_demos(
             horizon = get_task(task).horizon
             wanted = todo[task]
             done = 0
-            last_arrival: float | None = None
+            last_arrival = 0.0
+            arrivals = 0
             trajectories = _episodes(
                 task,
                 image_size=image_size,
@@ -687,7 +697,10 @@ def collect_demos(
                     success = bool(trajectory["next", "success"].any())
                     env_frames += length
                     now = time.perf_counter()
-                    if last_arrival is not None:  # the first episode pays the env start-up
+                    # the first episode of each worker pays the env start-up: count frames
+                    # and time from the arrival of the last of those on
+                    arrivals += 1
+                    if arrivals > workers:
                         steady_frames += length
                         steady_time += now - last_arrival
                     last_arrival = now

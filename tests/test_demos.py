@@ -110,6 +110,7 @@ def test_collects_five_demos_per_task_and_reloads_with_episode_boundaries(five_p
 
 
 @pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:SliceSampler returned a short flat batch")
 def test_slices_longer_than_short_episodes_still_stay_inside_them(five_per_task):
     out, _ = five_per_task
     rb = load_demos(out, batch_size=40, slice_len=40, strict_length=False)
@@ -251,6 +252,18 @@ def test_sigkilled_collect_script_resumes_to_the_requested_count(tmp_path):
     assert (store.storage._storage["episode"][store.frames :] == -1).all()
     rb = load_demos(out, batch_size=32, slice_len=8, strict_length=True)
     _assert_slices_stay_in_episodes(rb, 8)
+
+
+def test_two_worker_collection_stores_whole_episodes(tmp_path):
+    summary = collect_demos(
+        tmp_path, tasks=["Lift"], episodes_per_task=3, image_size=16, workers=2, progress=False
+    )
+    assert summary["workers"] == 2 and summary["store"]["episodes"] == 3
+    store = DemoStore(tmp_path, readonly=True)
+    data = store.storage.get(torch.arange(store.frames))
+    _check_episode_layout(data, store.meta)
+    firsts = [data["proprio"][r["start"]] for r in store.meta["episodes"]]
+    assert not torch.equal(firsts[0], firsts[1])  # the workers got different seeds
 
 
 def test_failed_episodes_are_dropped_and_counted(tmp_path):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -103,6 +104,7 @@ def parse_options(argv: list[str] | None = None) -> CollectOptions:
 def main(argv: list[str] | None = None) -> dict:
     """Run the collection described by ``argv``; print and return its summary."""
     torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # keep stdout for the summary
     opts = parse_options(argv)
     summary = collect_demos(
         None if opts.dry_run else opts.out,
