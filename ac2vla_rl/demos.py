@@ -58,7 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
@@ -232,7 +232,18 @@ class DemoStore:
             if readonly:  # pragma: no cover - read_metadata raised already
                 raise FileNotFoundError(self.path)
             self.path.mkdir(parents=True, exist_ok=True)
-            self._remove_stray_storages(keep=None)
+            foreign = sorted(
+                c.name
+                for c in self.path.iterdir()
+                if not c.name.startswith("storage")
+                and c.name not in (METADATA_FILE + ".tmp", "summary.json")
+            )
+            if foreign:
+                raise ValueError(
+                    f"{str(self.path)!r} holds no {METADATA_FILE} but is not empty ({foreign[:5]}):"
+                    " refusing to start a demonstration store in it; pick a new or empty folder"
+                )
+            self._remove_stray_storages(keep=None)  # leftovers of a crash before a first commit
             self.meta = {
                 "format": _FORMAT_NAME,
                 "format_version": FORMAT_VERSION,
@@ -301,7 +312,13 @@ class DemoStore:
                 "which is missing"
             )
         storage = LazyMemmapStorage(self.meta["capacity"], scratch_dir=folder)
-        storage.loads(folder)
+        if self.readonly:
+            # copy-on-write mappings: works on read-only files, and stray writes never reach
+            # the disk
+            storage._storage = TensorDict.load_memmap(folder, mode="r")
+            storage.initialized = True
+        else:
+            storage.loads(folder)
         data = storage._storage
         missing = [_key_name(k) for k in self.frame_keys if k not in data.keys(include_nested=True)]
         if missing:

@@ -359,6 +359,23 @@ def test_load_demos_names_what_is_missing_or_incompatible(tmp_path):
         load_demos(tmp_path / "broken", required_keys=())
 
 
+def test_store_refuses_a_foreign_non_empty_folder(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not empty"):
+        DemoStore(tmp_path, pixels_shape=None)
+    assert (tmp_path / "notes.txt").exists()
+
+
+def test_readonly_store_never_writes_to_disk(tmp_path):
+    store = DemoStore(tmp_path, pixels_shape=None)
+    store.append(_fake_episode(4, pixels=None), task="Lift")
+    for f in tmp_path.rglob("*.memmap"):
+        f.chmod(0o444)
+    ro = DemoStore(tmp_path, readonly=True)
+    ro.storage._storage["step"][0] = 99  # a copy-on-write page: the file keeps its value
+    assert DemoStore(tmp_path, readonly=True).storage.get(0)["step"] == 0
+
+
 def test_empty_store_cannot_be_sampled(tmp_path):
     DemoStore(tmp_path, pixels_shape=None).record_failure("Lift")
     with pytest.raises(ValueError, match="no episode"):

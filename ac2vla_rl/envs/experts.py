@@ -71,7 +71,13 @@ _FULLY_OPEN_WIDTH = 0.075  # finger-joint width above which the gripper counts a
 
 
 class Phase(IntEnum):
-    """The phases of the scripted experts, as written to ``"expert_phase"``."""
+    """The phases of the scripted experts, as written to ``"expert_phase"``.
+
+    Examples:
+        >>> from ac2vla_rl.envs.experts import Phase
+        >>> Phase(3).name, int(Phase.PULL)
+        ('LIFT', 8)
+    """
 
     #: move (gripper open) above the grasp point and turn the gripper to face the object.
     APPROACH = 0
