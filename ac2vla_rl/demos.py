@@ -602,7 +602,7 @@ def _frames_of(trajectory: TensorDictBase, pixels: bool) -> TensorDictBase:
 def collect_demos(
     out_dir: str | os.PathLike | None,
     *,
-    tasks: Sequence[str] | None = None,
+    tasks: Sequence[str | int] | None = None,
     episodes_per_task: int = 50,
     image_size: int = 84,
     workers: int = 1,
@@ -624,7 +624,7 @@ def collect_demos(
 
     Args:
         out_dir: the store folder (ignored by a dry run).
-        tasks: registered task names; all of them by default.
+        tasks: registered task names (or ids); all of them by default.
         episodes_per_task: successful episodes wanted per task (in total, over resumed runs).
         image_size: camera image size in pixels.
         workers: env processes (``1``: the env runs in this process).
@@ -658,9 +658,10 @@ def collect_demos(
         >>> s["tasks"]["Door"]["success_rate"]
         1.0
     """
-    tasks = list(task_names() if tasks is None else tasks)
-    for t in tasks:
-        get_task(t)
+    # registered names (ids accepted), each once, in the given order
+    tasks = list(
+        dict.fromkeys(get_task(t).name for t in (task_names() if tasks is None else tasks))
+    )
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     if workers < 1:
@@ -693,7 +694,6 @@ def collect_demos(
                 continue
             counts = dry_counts[task] if store is None else store.task_counts().get(task, {})
             run_seed = _run_seed(seed, task, int(counts.get("attempts", 0)))
-            horizon = get_task(task).horizon
             wanted = todo[task]
             done = 0
             last_arrival = 0.0
@@ -728,7 +728,8 @@ def collect_demos(
                         c["episodes" if success else "failures"] += 1
                         done += 1
                     elif success:
-                        hint = store.frames + sum(todo[t] for t in tasks) * horizon
+                        # room for every episode still wanted at its task's horizon
+                        hint = store.frames + sum(todo[t] * get_task(t).horizon for t in tasks)
                         index = store.append(
                             _frames_of(trajectory, pixels), task=task, capacity_hint=hint
                         )
