@@ -301,3 +301,11 @@ def test_missing_egl_gives_an_error_naming_what_to_install(monkeypatch):
     monkeypatch.setattr(robosuite, "make", no_egl)
     with pytest.raises(RuntimeError, match="apt-get install libegl1"):
         RobosuiteEnv("Lift")
+
+
+def test_task_specs_pickle_for_spawned_workers():
+    import pickle
+
+    for spec in TASKS.values():
+        clone = pickle.loads(pickle.dumps(spec))
+        assert clone.name == spec.name and clone.instruction == spec.instruction

@@ -15,6 +15,7 @@ from ac2vla_rl.envs.rendering import ensure_gl_backend
 
 ensure_gl_backend()
 
+from ac2vla_rl.envs.experts import ExpertNoise, ScriptedExpert, make_expert_env  # noqa: E402
 from ac2vla_rl.envs.robosuite_env import (  # noqa: E402
     IMAGE_SIZE_RANGE,
     PROPRIO_KEYS,
@@ -30,11 +31,14 @@ __all__ = [
     "PLACEMENTS",
     "PROPRIO_KEYS",
     "TASKS",
+    "ExpertNoise",
     "RobosuiteEnv",
     "RobosuiteWrapper",
     "TaskSpec",
     "build_robosuite_env",
+    "ScriptedExpert",
     "get_task",
     "make_env",
+    "make_expert_env",
     "task_names",
 ]

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -60,25 +61,29 @@ class TaskSpec:
     camera: str = "agentview"
 
 
+def _build_cube_sampler(x: float, y: float, z_offset: float, table_offset: np.ndarray):
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    return UniformRandomSampler(
+        name="ObjectSampler",
+        mujoco_objects=None,
+        x_range=[-x, x],
+        y_range=[-y, y],
+        rotation=None,
+        ensure_object_boundary_in_range=False,
+        ensure_valid_placement=True,
+        reference_pos=table_offset,
+        z_offset=z_offset,
+    )
+
+
 def _cube_sampler(x: float, y: float, z_offset: float = 0.01) -> Callable[[np.ndarray], Any]:
-    """A uniform sampler over +-``x`` by +-``y`` metres around the table centre, any yaw."""
+    """A uniform sampler over +-``x`` by +-``y`` metres around the table centre, any yaw.
 
-    def build(table_offset: np.ndarray):
-        from robosuite.utils.placement_samplers import UniformRandomSampler
-
-        return UniformRandomSampler(
-            name="ObjectSampler",
-            mujoco_objects=None,
-            x_range=[-x, x],
-            y_range=[-y, y],
-            rotation=None,
-            ensure_object_boundary_in_range=False,
-            ensure_valid_placement=True,
-            reference_pos=table_offset,
-            z_offset=z_offset,
-        )
-
-    return build
+    A ``functools.partial`` of a module-level function, so that a :class:`TaskSpec` pickles
+    (spawned env workers receive it).
+    """
+    return partial(_build_cube_sampler, x, y, z_offset)
 
 
 def _door_sampler(table_offset: np.ndarray):
