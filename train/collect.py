@@ -17,16 +17,14 @@ Load the result for training with :func:`ac2vla_rl.demos.load_demos`.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import logging
 import sys
-import typing
 from dataclasses import dataclass, field
 
 import torch
 
+from ac2vla_rl.cli import parse_options as parse_options_of
 from ac2vla_rl.demos import collect_demos
 from ac2vla_rl.envs.tasks import task_names
 
@@ -65,32 +63,6 @@ class CollectOptions:
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
-    hints = typing.get_type_hints(CollectOptions)
-    for f in dataclasses.fields(CollectOptions):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kind = hints[f.name]
-        if kind is bool:
-            parser.add_argument(
-                flag,
-                action=argparse.BooleanOptionalAction,
-                default=default,
-                help=f.metadata["help"],
-            )
-        elif typing.get_origin(kind) is list:
-            (item,) = typing.get_args(kind)
-            parser.add_argument(
-                flag, nargs="+", type=item, default=default, help=f.metadata["help"]
-            )
-        else:
-            parser.add_argument(flag, type=kind, default=default, help=f.metadata["help"])
-    return parser
-
-
 def parse_options(argv: list[str] | None = None) -> CollectOptions:
     """Parse command-line flags into :class:`CollectOptions`.
 
@@ -98,7 +70,7 @@ def parse_options(argv: list[str] | None = None) -> CollectOptions:
         >>> parse_options(["--tasks", "Lift", "Door", "--episodes", "5", "--dry-run"]).tasks
         ['Lift', 'Door']
     """
-    return CollectOptions(**vars(_parser().parse_args(argv)))
+    return parse_options_of(CollectOptions, argv, description=__doc__.split("\n\n")[0])
 
 
 def main(argv: list[str] | None = None) -> dict:
