@@ -12,14 +12,6 @@ from ac2vla_rl.models import VLAConfig
 from ac2vla_rl.policy import DenseVLAPolicy
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 class Recorder:
     """A trivial policy (random actions from its own seeded generator) that records what it saw."""
 
@@ -100,3 +92,34 @@ def test_docstring_examples_run():
 
     result = doctest.testmod(ac2vla_rl.eval.success)
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_blind_policy_feeds_zero_images_and_leaves_the_rollout_untouched():
+    from tensordict.nn import TensorDictModuleBase
+
+    from ac2vla_rl.eval import BlindPolicy, make_eval_env
+
+    class Recorder(TensorDictModuleBase):
+        in_keys = ["pixels"]
+        out_keys = ["action"]
+
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def forward(self, td):
+            self.seen.append(int(td["pixels"].max()))
+            td["action"] = torch.zeros(7)
+            return td
+
+    env = make_eval_env("Lift", image_size=16, max_steps=3)
+    try:
+        sighted, blind = Recorder(), Recorder()
+        env.set_seed(0)
+        a = env.rollout(3, sighted)
+        env.set_seed(0)
+        b = env.rollout(3, BlindPolicy(blind))
+    finally:
+        env.close()
+    assert min(sighted.seen) > 0 and max(blind.seen) == 0
+    assert torch.equal(a["pixels"], b["pixels"])  # the recorded observations keep their images

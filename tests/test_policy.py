@@ -28,14 +28,6 @@ CFG = VLAConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make_policy(seed: int | None = 0, **kw) -> DenseVLAPolicy:
     torch.manual_seed(0)
     policy = DenseVLAPolicy(config=CFG, seed=seed, **kw)

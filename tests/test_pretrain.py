@@ -32,14 +32,6 @@ CFG = VLAConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def demos(n_episodes: int = 3, length: int = 5) -> ReplayBuffer:
     """A tiny synthetic demo buffer: episodes of ``length`` frames, actions set by the image."""
     g = torch.Generator().manual_seed(0)
