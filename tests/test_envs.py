@@ -309,3 +309,15 @@ def test_task_specs_pickle_for_spawned_workers():
     for spec in TASKS.values():
         clone = pickle.loads(pickle.dumps(spec))
         assert clone.name == spec.name and clone.instruction == spec.instruction
+
+
+def test_reset_observation_has_every_object_sensor_filled():
+    # robosuite leaves PickPlaceCan's can-to-gripper pose at zeros on its own reset observation
+    env = RobosuiteEnv("PickPlaceCan", pixels=False)
+    try:
+        first = env.reset()["object_state"]
+        raw = env._env._get_observations(force_update=True)["object-state"]
+        assert torch.allclose(first, torch.as_tensor(raw, dtype=torch.float32))
+        assert first[:7].abs().sum() > 0
+    finally:
+        env.close()

@@ -276,7 +276,11 @@ class RobosuiteWrapper(_EnvWrapper):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self._make_gl_current()
         with _numpy_global_seed(int(self._rng.integers(2**31 - 1))):
-            obs = self._env.reset()
+            self._env.reset()
+        # robosuite computes its sensors in registration order through a per-step cache; on
+        # reset, some read the cache before it is filled (PickPlaceCan's can-to-gripper pose
+        # comes out as zeros). A second, forced pass reads them all right.
+        obs = self._env._get_observations(force_update=True)
         self._elapsed = 0
         out = self._read_obs(obs)
         out.update(self.full_done_spec.zero())
