@@ -187,3 +187,23 @@ def test_docstring_examples_run():
 
     result = doctest.testmod(ac2vla_rl.policy)
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_shipped_teacher_loads_weights_only_and_acts():
+    import ac2vla_rl
+
+    path = ac2vla_rl.DEFAULT_TEACHER
+    assert path.is_file(), f"the shipped teacher is missing: {path}"
+    assert path.stat().st_size < 25 * 2**20
+    raw = torch.load(path, weights_only=True, map_location="cpu")
+    assert raw["config"]["text_encoder"] == "minilm"
+    policy = DenseVLAPolicy.from_checkpoint(path, seed=0)
+    td = TensorDict(
+        {
+            "pixels": torch.zeros(3, 84, 84, dtype=torch.uint8),
+            "proprio": torch.zeros(9),
+            "task_id": torch.tensor([0]),
+        }
+    )
+    out = policy(td)
+    assert out["action"].shape == (7,) and out["action"].abs().max() <= 1

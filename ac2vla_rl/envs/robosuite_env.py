@@ -201,7 +201,8 @@ class RobosuiteWrapper(_EnvWrapper):
     def _make_specs(self, env) -> None:
         self._render_ctx = env.sim._render_context_offscreen if self.pixels else None
         self._make_gl_current()
-        obs = env.reset()
+        with _numpy_global_seed(0):  # leave numpy's global RNG as the user had it
+            obs = env.reset()
         low, high = env.action_spec
         self._action_shape = torch.Size([len(low)])
         td = self._read_obs(obs)
@@ -238,7 +239,7 @@ class RobosuiteWrapper(_EnvWrapper):
         )
 
     def _init_env(self) -> None:
-        self._task_id = torch.tensor([self.task.task_id], dtype=torch.int64, device=self.device)
+        pass  # built and reset in _build_env/_make_specs; seeded by set_seed
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
