@@ -30,25 +30,24 @@ def _median_ratio(a: list[float], b: list[float]) -> float:
 
 
 def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed: int) -> None:
-    from ac2vla_rl.envs import RobosuiteEnv, build_robosuite_env
-    from ac2vla_rl.envs.rendering import apply_fast_render
-    from ac2vla_rl.envs.robosuite_env import _numpy_global_seed
+    """Raw ``robosuite`` steps against ``RobosuiteEnv.step`` on the *same* robosuite instance.
 
-    raw = build_robosuite_env(task, image_size=image_size)
-    raw.sim._render_context_offscreen.gl_ctx.make_current()
-    apply_fast_render(raw.sim)
+    Both paths step the very env the wrapper holds (same model, render context and settings),
+    from the same seeded initial state with the same actions, so the difference is the wrapper.
+    """
+    from ac2vla_rl.envs import RobosuiteEnv
+
     env = RobosuiteEnv(task, image_size=image_size)
+    raw = env._env
     actions = torch.rand(steps, 7, generator=torch.Generator().manual_seed(seed)) * 2 - 1
     actions_np = actions.double().numpy()
-    raw_ctx = raw.sim._render_context_offscreen.gl_ctx
 
     def run_raw(episode_seed: int) -> float:
-        raw_ctx.make_current()  # several envs share this process: render into raw's context
-        with _numpy_global_seed(episode_seed):
-            raw.reset()
+        env.set_seed(episode_seed)
+        env.reset()
         t0 = time.perf_counter()
         for a in actions_np:
-            raw_ctx.make_current()
+            env._make_gl_current()  # what the wrapper does too (several envs per process)
             raw.step(a)
         return (time.perf_counter() - t0) / steps
 
@@ -70,13 +69,12 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
         env_times.append(out[run_wrapped])
     ratio = _median_ratio(env_times, raw_times)
     print(
-        f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats: "
+        f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats, one robosuite instance: "
         f"raw robosuite {statistics.median(raw_times) * 1e3:.2f} ms/step, "
         f"RobosuiteEnv {statistics.median(env_times) * 1e3:.2f} ms/step, "
         f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +3%)"
     )
     env.close()
-    raw.close()
 
 
 def render_speed(task: str, image_size: int, frames: int, repeats: int) -> None:

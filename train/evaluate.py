@@ -38,16 +38,19 @@ class EvaluateOptions:
     workers: int = field(default=1, metadata={"help": "episode worker processes"})
     threads: int = field(default=2, metadata={"help": "torch threads (per worker: 1)"})
     blind: bool = field(default=False, metadata={"help": "zero the images (the blind check)"})
+    ensemble: bool = field(
+        default=False, metadata={"help": "CogACT adaptive ensembling of overlapping chunks"}
+    )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
-    dense = DenseVLAPolicy.from_checkpoint(opts.checkpoint)
+    dense = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
     policy = BlindPolicy(dense) if opts.blind else dense
     image_size = dense.model.config.image_size
-    tag = "blind" if opts.blind else "sighted"
+    tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
     results = {}
     for task in opts.tasks:
         res = evaluate_success(
