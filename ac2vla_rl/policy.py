@@ -151,6 +151,14 @@ class DenseVLAPolicy(TensorDictModuleBase):
         self.generator: torch.Generator | None = None
         self.reset_noise(seed)
         self._flops_cache: dict[int, float] = {}
+        # this step's analytic FLOPs for each task_id, built once: the per-step path only indexes
+        lengths = self.model.text.mask.sum(-1).tolist()
+        self.register_buffer(
+            "_flops_by_task",
+            torch.tensor([[self.step_flops(int(n))] for n in lengths], dtype=torch.float32),
+            persistent=False,
+        )
+        self._flops_by_task = self._flops_by_task.to(self.device)
         self.eval()  # a policy acts; training goes through DenseVLA.loss
 
     @property
@@ -219,9 +227,7 @@ class DenseVLAPolicy(TensorDictModuleBase):
         return self._flops_cache[n_text]
 
     def _step_flops(self, task_id: torch.Tensor) -> torch.Tensor:
-        lengths = self.model.text.mask[task_id.reshape(-1)].sum(-1).tolist()
-        values = [self.step_flops(int(n)) for n in lengths]
-        return torch.tensor(values, dtype=torch.float32, device=task_id.device)[:, None]
+        return self._flops_by_task[task_id.reshape(-1)]
 
     def _ensemble(self, tensordict: TensorDictBase, chunk: torch.Tensor) -> torch.Tensor:
         if chunk.shape[0] != 1:

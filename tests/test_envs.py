@@ -79,7 +79,7 @@ def test_check_env_specs_passes_batched_with_two_workers(task):
         env.close()
 
 
-def test_make_env_builds_single_and_parallel_envs():
+def test_make_env_builds_a_robosuite_env():
     env = make_env("Lift", pixels=False)
     assert isinstance(env, RobosuiteEnv)
     env.close()
