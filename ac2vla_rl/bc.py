@@ -247,6 +247,12 @@ class BCOptions:
     progress: bool = True
     #: device to train on ("cpu", "cuda", ...); batches are drawn on the CPU and moved there
     device: str = "cpu"
+    #: warm start: a policy or trainer checkpoint whose config and weights the new run starts
+    #: from (a fresh optimizer and schedule; ignored when resuming ``checkpoint_path``)
+    init_from: str | None = None
+    #: sampling weight of each task id's frames, as a list indexed by task id (None: uniform
+    #: over frames); e.g. ``[2, 1, 1, 1]`` draws task 0's frames twice as often per frame
+    task_weights: list[float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -347,6 +353,8 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "seed",
         "shift_pixels",
         "steps",
+        "init_from",
+        "task_weights",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -407,6 +415,10 @@ def train_bc(
             raise ValueError(f"cannot resume {ckpt!r}: its VLAConfig differs from the one given")
         _check_options(saved["metadata"]["bc_options"], opts, ckpt)
         config = saved_cfg
+    warm = None
+    if saved is None and opts.init_from is not None:
+        warm = _warm_start(opts.init_from, config)
+        config = warm.config
     config = VLAConfig() if config is None else config
     dataset = (
         data
@@ -428,6 +440,10 @@ def train_bc(
         start = int(saved["trainer"]["step"])
         history = list(saved["trainer"]["history"])
         _set_rng_state(saved["trainer"]["rng"])
+    elif warm is not None:
+        torch.manual_seed(opts.seed)
+        model = warm.to(opts.device)
+        opt = _make_optimizer(model, opts)
     else:
         torch.manual_seed(opts.seed)
         model = DenseVLA(config, instructions)
@@ -435,6 +451,7 @@ def train_bc(
         model.to(opts.device)
         opt = _make_optimizer(model, opts)
     model.train()
+    frame_weights = _frame_weights(dataset, opts.task_weights)
 
     bar = None
     if opts.progress:
@@ -445,7 +462,11 @@ def train_bc(
     t_last, samples = time.perf_counter(), 0
     for step in range(start, opts.steps):
         gen = step_generator(opts.seed, step)
-        batch = dataset.get(torch.randint(0, n, (opts.batch_size,), generator=gen))
+        if frame_weights is None:
+            idx = torch.randint(0, n, (opts.batch_size,), generator=gen)
+        else:
+            idx = torch.multinomial(frame_weights, opts.batch_size, replacement=True, generator=gen)
+        batch = dataset.get(idx)
         batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
         batch = batch.to(opts.device)
         lr = _lr_at(opts, step)
@@ -479,6 +500,41 @@ def train_bc(
         bar.close()
     model.eval()
     return BCResult(model, max(start, opts.steps), history, ckpt)
+
+
+def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:
+    """The model of a policy or trainer checkpoint (its own config; a different one raises)."""
+    saved = read_checkpoint(path, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict"))
+    saved_cfg = VLAConfig.from_dict(dict(saved["config"]))
+    if config is not None and config != saved_cfg:
+        raise ValueError(
+            f"cannot warm-start from {path!r}: its VLAConfig differs from the one given "
+            "(pass config=None to take the checkpoint's)"
+        )
+    model = DenseVLA(saved_cfg, embed_text=False)
+    model.load_state_dict(saved["state_dict"])
+    return model
+
+
+def _frame_weights(dataset: BCDataset, task_weights: Sequence[float] | None) -> torch.Tensor | None:
+    """Per-frame sampling weights from per-task weights (None: uniform)."""
+    if task_weights is None:
+        return None
+    w = torch.as_tensor([float(x) for x in task_weights], dtype=torch.double)
+    if w.dim() != 1 or w.numel() == 0 or bool((w < 0).any()) or not bool(torch.isfinite(w).all()):
+        raise ValueError(
+            f"task_weights must be a non-empty list of finite weights >= 0, got {task_weights}"
+        )
+    task = dataset.frames["task_id"].reshape(len(dataset)).long()
+    if int(task.max()) >= w.numel() or int(task.min()) < 0:
+        raise ValueError(
+            f"task_weights has {w.numel()} entries but the data holds task ids "
+            f"{int(task.min())}..{int(task.max())}"
+        )
+    per_frame = w[task]
+    if float(per_frame.sum()) <= 0:
+        raise ValueError("task_weights give every frame of the data weight 0")
+    return per_frame
 
 
 def _closed_loop(model: DenseVLA, opts: BCOptions, evaluate) -> dict[str, float]:

@@ -60,7 +60,11 @@ def options_parser(cls: type, description: str | None = None) -> argparse.Argume
             parser.add_argument(flag, nargs="+", type=args[0], default=default, help=help_text)
         elif origin in (typing.Union, types.UnionType) and type(None) in args:
             (inner,) = [a for a in args if a is not type(None)]
-            parser.add_argument(flag, type=_optional(inner), default=default, help=help_text)
+            if typing.get_origin(inner) is list:
+                (item,) = typing.get_args(inner)
+                parser.add_argument(flag, nargs="+", type=item, default=default, help=help_text)
+            else:
+                parser.add_argument(flag, type=_optional(inner), default=default, help=help_text)
         else:
             parser.add_argument(flag, type=kind, default=default, help=help_text)
     return parser

@@ -183,9 +183,9 @@ def test_mismatched_checkpoint_raises_value_error_naming_the_problem(tmp_path, e
 def test_docstring_examples_run():
     import doctest
 
-    import ac2vla_rl.policy
+    import ac2vla_rl.policy.dense
 
-    result = doctest.testmod(ac2vla_rl.policy)
+    result = doctest.testmod(ac2vla_rl.policy.dense)
     assert result.failed == 0 and result.attempted > 0
 
 

@@ -19,6 +19,7 @@ import torch
 from ac2vla_rl.bc import BCDataset, BCOptions, train_bc
 from ac2vla_rl.cli import parse_options
 from ac2vla_rl.models import VLAConfig
+from ac2vla_rl.policy import DenseVLAPolicy
 
 
 @dataclass
@@ -68,6 +69,18 @@ class PretrainArgs:
         default=5, metadata={"help": "episodes per task of the success check"}
     )
     device: str = field(default="cpu", metadata={"help": 'device to train on ("cpu", "cuda")'})
+    init_from: str | None = field(
+        default=None,
+        metadata={
+            "help": "warm start from this policy/trainer checkpoint (its config and weights; "
+            "fresh optimizer and schedule)"
+        },
+    )
+    task_weights: list[float] | None = field(
+        default=None,
+        metadata={"help": "sampling weight per task id, e.g. 2 1 1 1 (default: uniform over frames)"},
+    )
+    warmup_steps: int = field(default=200, metadata={"help": "linear learning-rate warm-up steps"})
     model: str = field(
         default="{}", metadata={"help": "VLAConfig overrides as JSON, e.g. '{\"n_layers\": 6}'"}
     )
@@ -84,8 +97,14 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
     from ac2vla_rl.demos import load_demos
 
-    config = VLAConfig(text_encoder=args.text_encoder, **json.loads(args.model))
-    data = BCDataset.from_source(load_demos(args.demos), chunk_len=config.chunk_len)
+    overrides = json.loads(args.model)
+    if args.init_from is not None and not overrides:
+        config = None  # the warm-start checkpoint's own config
+        chunk_len = DenseVLAPolicy.from_checkpoint(args.init_from).model.config.chunk_len
+    else:
+        config = VLAConfig(text_encoder=args.text_encoder, **overrides)
+        chunk_len = config.chunk_len
+    data = BCDataset.from_source(load_demos(args.demos), chunk_len=chunk_len)
     options = BCOptions(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -98,9 +117,11 @@ def main(argv: list[str] | None = None) -> None:
         eval_tasks=list(args.eval_tasks),
         eval_episodes=args.eval_episodes,
         device=args.device,
+        init_from=args.init_from,
+        task_weights=None if args.task_weights is None else list(args.task_weights),
+        warmup_steps=args.warmup_steps,
     )
     result = train_bc(config, data, options)
-    from ac2vla_rl.policy import DenseVLAPolicy
 
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     DenseVLAPolicy(result.model).save_checkpoint(

@@ -1,0 +1,199 @@
+"""The cognition cache's operators: action-delta proxy, robust vision hash, keys, LRU lookup and insert.
+
+The paper's cache path (Sec. 3.3, eqs. vision_pool and cache_key, Algorithm 1 lines 7-11 and
+17-18), one function per operator:
+
+- :func:`delta_proxy`: ``||Delta a_t||``, the action-delta norm (``Delta a_t = a(t-1) - a(t-2)``,
+  the ``action_delta`` that :class:`~ac2vla_rl.transforms.ActionContextTransform` carries);
+- :func:`vision_pool`: ``v_bar = MeanPool(V)`` (eq. vision_pool);
+- :func:`vision_hash`: the robust hash: normalise ``v_bar`` (centre, unit norm), project with a
+  fixed random matrix, quantise to sign bits, hash the bit code (SplitMix64 finaliser);
+- :func:`cache_key`: ``k_t = (Quant(||Delta a_t||), Hash(v_bar))``, int64 ``[B, 2]``;
+- :func:`cache_lookup`: ``(h_t, z_t) = C.Get(k_t)`` over one env's ``K`` slots;
+- :func:`cache_update`: LRU ages, the hit slot refreshed, and ``C.Put(k_t, z_t)`` into a free or
+  the oldest slot, only where written (the caller writes on *request and miss*).
+
+All functions are batched over envs (``[B, K, ...]`` cache state, one row per env, as
+:class:`~ac2vla_rl.transforms.CognitionCacheTransform` keeps it) and never modify their inputs.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models.cache import cache_lookup, cache_update
+    >>> z = torch.zeros(1, 2, 3); key = torch.zeros(1, 2, 2, dtype=torch.long)
+    >>> valid = torch.zeros(1, 2, dtype=torch.bool); age = torch.zeros(1, 2, dtype=torch.long)
+    >>> k = torch.tensor([[1, 42]])
+    >>> cache_lookup(z, key, valid, k)[0].tolist()  # empty cache: a miss
+    [False]
+    >>> z, key, valid, age = cache_update(z, key, valid, age, k, torch.ones(1, 3),
+    ...                                   hit_slot=torch.tensor([-1]), write=torch.tensor([True]))
+    >>> hit, z_hit, slot = cache_lookup(z, key, valid, k)
+    >>> hit.tolist(), z_hit.tolist(), slot.tolist()
+    ([True], [[1.0, 1.0, 1.0]], [0])
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ac2vla_rl.transforms.action_context import quantize_delta_norm
+
+__all__ = [
+    "HASH_MASK",
+    "cache_key",
+    "cache_lookup",
+    "cache_update",
+    "delta_proxy",
+    "hash_projection",
+    "splitmix64",
+    "vision_hash",
+    "vision_pool",
+]
+
+#: hashes are non-negative int64 (63 bits)
+HASH_MASK = (1 << 63) - 1
+_M1, _M2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+
+
+def delta_proxy(action_delta: torch.Tensor) -> torch.Tensor:
+    """``DeltaProxy``: ``||Delta a_t||`` ``[..., 1]`` from ``action_delta`` ``[..., A]`` (a(t-1) - a(t-2))."""
+    return torch.linalg.vector_norm(action_delta.float(), dim=-1, keepdim=True)
+
+
+def vision_pool(tokens: torch.Tensor) -> torch.Tensor:
+    """Eq. vision_pool: ``v_bar = MeanPool(V)``, ``[B, N, d] -> [B, d]``."""
+    return tokens.mean(dim=-2)
+
+
+def hash_projection(dim: int, bits: int, seed: int = 0) -> torch.Tensor:
+    """The fixed random projection ``[dim, bits]`` of :func:`vision_hash` (Gaussian, seeded)."""
+    if not 1 <= bits <= 62:
+        raise ValueError(f"hash bits must be in [1, 62], got {bits}")
+    gen = torch.Generator().manual_seed(int(seed))
+    return torch.randn(dim, bits, generator=gen)
+
+
+def splitmix64(x: torch.Tensor) -> torch.Tensor:
+    """SplitMix64's finaliser on int64 (wrapping arithmetic), masked to 63 bits."""
+    x = x.to(torch.int64)
+    x = x ^ (x >> 30) & ((1 << 34) - 1)
+    x = x * _signed(_M1)
+    x = x ^ (x >> 27) & ((1 << 37) - 1)
+    x = x * _signed(_M2)
+    x = x ^ (x >> 31) & ((1 << 33) - 1)
+    return x & HASH_MASK
+
+
+def _signed(c: int) -> int:
+    return c - (1 << 64) if c >= 1 << 63 else c
+
+
+def vision_hash(
+    v_bar: torch.Tensor, projection: torch.Tensor, center: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``Hash(v_bar)``: normalise, project, quantise to sign bits, hash; int64 ``[B]``.
+
+    Args:
+        v_bar: pooled vision features ``[B, d]``.
+        projection: ``[d, bits]`` from :func:`hash_projection`.
+        center: subtracted before normalising (e.g. the features' mean over typical scenes, so
+            the bits encode how a scene differs from the usual one); None: the feature mean of
+            each vector.
+
+    Nearby features give the same bits unless a projection lands within the noise of zero, so
+    tiny feature noise rarely changes the hash while different scenes do (rates measured in
+    ``tests/test_router.py``).
+    """
+    x = v_bar.float()
+    x = x - (x.mean(-1, keepdim=True) if center is None else center.to(x))
+    x = F.normalize(x, dim=-1)
+    bits = (x @ projection.to(x)) > 0
+    weights = 1 << torch.arange(bits.shape[-1], device=bits.device, dtype=torch.int64)
+    code = (bits.to(torch.int64) * weights).sum(-1)
+    return splitmix64(code)
+
+
+def cache_key(
+    delta_norm: torch.Tensor,
+    v_bar: torch.Tensor,
+    projection: torch.Tensor,
+    *,
+    num_bins: int = 8,
+    max_norm: float = 1.0,
+    center: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Eq. cache_key: ``k_t = (Quant(||Delta a_t||), Hash(v_bar))``, int64 ``[B, 2]``.
+
+    ``delta_norm`` ``[B, 1]`` (:func:`delta_proxy`), quantised by
+    :func:`~ac2vla_rl.transforms.quantize_delta_norm` into ``num_bins`` bins up to ``max_norm``.
+    """
+    q = quantize_delta_norm(delta_norm.reshape(-1), num_bins=num_bins, max_norm=max_norm)
+    return torch.stack((q.to(torch.int64), vision_hash(v_bar, projection, center)), dim=-1)
+
+
+def cache_lookup(
+    z: torch.Tensor, key: torch.Tensor, valid: torch.Tensor, query: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C.Get(k_t)`` per env: a valid slot whose key equals ``query``.
+
+    Args:
+        z: ``[B, K, d]`` cached features; key: ``[B, K, 2]``; valid: bool ``[B, K]``;
+        query: ``[B, 2]``.
+
+    Returns:
+        ``(hit bool [B], z_hit [B, d] (zeros on a miss), slot int64 [B] (-1 on a miss))``; the
+        first matching slot wins (keys are unique per env by construction).
+    """
+    match = valid & (key == query[:, None, :]).all(-1)  # [B, K]
+    hit = match.any(-1)
+    slot = torch.where(
+        hit, match.to(torch.int8).argmax(-1), torch.full_like(hit, -1, dtype=torch.long)
+    )
+    z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
+    return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
+
+
+def cache_update(
+    z: torch.Tensor,
+    key: torch.Tensor,
+    valid: torch.Tensor,
+    age: torch.Tensor,
+    query: torch.Tensor,
+    new_z: torch.Tensor,
+    *,
+    hit_slot: torch.Tensor,
+    write: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of the LRU cache per env, out of place.
+
+    Every valid slot ages by one; a hit slot (``hit_slot >= 0``) is refreshed to age 0;
+    where ``write`` is True, ``(query, new_z)`` go into the first free slot, else the oldest
+    (least recently used) one, at age 0.
+
+    Args:
+        z, key, valid, age: the cache state ``[B, K, d]``, ``[B, K, 2]``, ``[B, K]``, ``[B, K]``.
+        query: the step's keys ``[B, 2]``; new_z: ``[B, d]`` the features to write.
+        hit_slot: int64 ``[B]`` from :func:`cache_lookup`.
+        write: bool ``[B]`` (``request & ~hit`` in Algorithm 1).
+
+    Returns:
+        the new ``(z, key, valid, age)``.
+    """
+    b, k = valid.shape
+    rows = torch.arange(b, device=valid.device)
+    age = torch.where(valid, age + 1, torch.zeros_like(age))
+    refreshed = hit_slot >= 0
+    age = age.clone()
+    age[rows[refreshed], hit_slot[refreshed]] = 0
+    # the slot to write: first free one, else the oldest
+    free = ~valid
+    oldest = torch.where(valid, age, torch.full_like(age, -1)).argmax(-1)
+    target = torch.where(free.any(-1), free.to(torch.int8).argmax(-1), oldest)
+    w = write.reshape(-1)
+    r, t = rows[w], target[w]
+    z, key, valid = z.clone(), key.clone(), valid.clone()
+    z[r, t] = new_z[w].to(z.dtype)
+    key[r, t] = query[w]
+    valid[r, t] = True
+    age[r, t] = 0
+    return z, key, valid, age

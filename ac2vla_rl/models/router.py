@@ -1,0 +1,331 @@
+"""The action-prior router: action context -> cache, token and layer gates (paper Sec. 3.2).
+
+One function per equation:
+
+- :func:`pool_vision` (eq. cond_vis): ``s^v = (MeanPool(V) + MaxPool(V)) / 2``;
+- :func:`pool_text` (eq. cond_txt): ``s^u = (E[l] + MeanPool(E)) / 2`` with ``l`` the last valid
+  token under the mask (mean pooling over valid tokens);
+- :func:`step_embedding`: the sinusoidal ``e(tau_t)`` of the step index;
+- :func:`cache_cue`: ``s^c``, the quantised action-delta norm (one-hot), compact cache statistics
+  (fraction of slots filled, the episode's hit rate so far, mean slot age) and the availability
+  probe (whether the current key is in the cache);
+- :class:`ActionPriorRouter` (eq. cond_fuse): ``c_t = f_fuse(psi_a(a_{t-1}), psi_v(s^v),
+  psi_u(s^u), psi_tau(e(tau)), psi_c(s^c))``, all inputs detached, and the heads
+  :func:`cache_gate` (eq. cache_gate), :func:`token_keep_scores` (eq. tok_score) and
+  :func:`layer_gates` (eq. lay_gate).
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models import VLAConfig
+    >>> from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
+    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=3)
+    >>> router = ActionPriorRouter(cfg, RouterConfig(hidden=16))
+    >>> V = torch.randn(2, cfg.n_vision, 32); E = torch.randn(2, 5, 32)
+    >>> out = router(V, E, None, prev_action=torch.zeros(2, 7), step=torch.tensor([[0], [4]]),
+    ...              cue=torch.zeros(2, router.cue_dim))
+    >>> out.p_cache.shape, out.token_scores.shape, out.layer_probs.shape
+    (torch.Size([2, 1]), torch.Size([2, 100]), torch.Size([2, 3]))
+    >>> bool((out.layer_probs > 0.9).all())  # the layer bias makes every layer run at first
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ac2vla_rl.models.config import VLAConfig
+
+__all__ = [
+    "ActionPriorRouter",
+    "RouterConfig",
+    "RouterOutput",
+    "cache_cue",
+    "cache_gate",
+    "geometric_prior",
+    "layer_gates",
+    "pool_text",
+    "pool_vision",
+    "step_embedding",
+    "token_keep_scores",
+]
+
+
+@dataclass
+class RouterConfig:
+    """Configuration of :class:`ActionPriorRouter` (and of the cache key it routes with).
+
+    Examples:
+        >>> from ac2vla_rl.models.router import RouterConfig
+        >>> RouterConfig.from_dict(RouterConfig().to_dict()) == RouterConfig()
+        True
+    """
+
+    #: shared hidden width of the projections and the fusion MLP (DESIGN.md: 128)
+    hidden: int = 128
+    #: cache-gate temperature T_cache
+    t_cache: float = 1.0
+    #: initial cache-gate bias (sigmoid(0) = 0.5: an untrained router requests at tau_cache 0.2)
+    cache_bias_init: float = 0.0
+    #: initial layer-gate bias: sigmoid(4) = 0.98, every layer runs at the start
+    layer_bias_init: float = 4.0
+    #: size of the sinusoidal step embedding
+    step_dim: int = 32
+    #: period scale of the step embedding (steps beyond it wrap smoothly)
+    max_steps: int = 1000
+    #: bins of Quant(||Delta a||) (cache key and cue)
+    delta_bins: int = 8
+    #: upper edge of the last regular bin of ||Delta a|| (the demos' 99th percentile is ~2,
+    #: their median ~0.1)
+    delta_max_norm: float = 1.0
+    #: sign bits of the vision hash
+    hash_bits: int = 12
+    #: seed of the hash's fixed random projection
+    hash_seed: int = 0
+    #: use the action-context inputs (a(t-1), step, cache cue); False is the visual-only router
+    action_context: bool = True
+    #: learnable weight gamma of the geometric prior g (initial value)
+    prior_weight_init: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (stored in checkpoints)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RouterConfig:
+        """From :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown RouterConfig fields: {', '.join(unknown)}")
+        return cls(**data)
+
+
+class RouterOutput(NamedTuple):
+    """The router's gates: ``p_cache`` ``[B, 1]``, ``token_scores`` ``[B, N_v]`` (None when not
+    asked for), ``layer_probs`` ``[B, L]`` (None when not asked for), and ``c`` ``[B, hidden]``."""
+
+    p_cache: torch.Tensor | None
+    token_scores: torch.Tensor | None
+    layer_probs: torch.Tensor | None
+    c: torch.Tensor
+
+
+def pool_vision(tokens: torch.Tensor) -> torch.Tensor:
+    """Eq. cond_vis: ``(MeanPool(V) + MaxPool(V)) / 2``, ``[B, N, d] -> [B, d]``."""
+    return 0.5 * (tokens.mean(-2) + tokens.amax(-2))
+
+
+def pool_text(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Eq. cond_txt: ``(E[l] + MeanPool(E)) / 2``, ``l`` the last valid token (mean over valid).
+
+    ``tokens`` ``[B, T, d]``; ``mask`` bool ``[B, T]`` (None: all valid).
+    """
+    if mask is None:
+        return 0.5 * (tokens[:, -1] + tokens.mean(-2))
+    m = mask.to(tokens.dtype)[..., None]
+    mean = (tokens * m).sum(-2) / m.sum(-2).clamp_min(1.0)
+    pos = torch.arange(mask.shape[-1], device=mask.device)
+    last = torch.where(mask, pos, torch.zeros_like(pos)).amax(-1)
+    last_tok = tokens.gather(1, last[:, None, None].expand(-1, 1, tokens.shape[-1]))[:, 0]
+    return 0.5 * (last_tok + mean)
+
+
+def step_embedding(step: torch.Tensor, dim: int, max_steps: int = 1000) -> torch.Tensor:
+    """Sinusoidal ``e(tau)`` ``[B, dim]`` of integer steps ``[B]`` / ``[B, 1]`` (Transformer style)."""
+    if dim % 2:
+        raise ValueError(f"step embedding size must be even, got {dim}")
+    t = step.reshape(-1).float()
+    freqs = torch.exp(
+        -math.log(max_steps)
+        * torch.arange(dim // 2, device=t.device, dtype=torch.float32)
+        / (dim // 2)
+    )
+    ang = t[:, None] * freqs[None]
+    return torch.cat((ang.sin(), ang.cos()), dim=-1)
+
+
+def cache_cue(
+    delta_bin: torch.Tensor,
+    num_bins: int,
+    valid: torch.Tensor | None,
+    age: torch.Tensor | None,
+    hits: torch.Tensor | None,
+    requests: torch.Tensor | None,
+    available: torch.Tensor | None,
+) -> torch.Tensor:
+    """``s^c`` ``[B, num_bins + 4]``: one-hot Quant(||Delta a||), fraction of slots filled, the
+    episode's hit rate so far, mean age of filled slots / 100, and the availability probe (1 when
+    the current key is in the cache). Cache entries that are None (no cache) count as empty."""
+    b = delta_bin.shape[0]
+    dev = delta_bin.device
+    onehot = F.one_hot(delta_bin.reshape(-1).clamp(0, num_bins - 1), num_bins).float()
+    zeros = torch.zeros(b, device=dev)
+    if valid is None:
+        filled, rate, mean_age = zeros, zeros, zeros
+    else:
+        vf = valid.float()
+        filled = vf.mean(-1)
+        mean_age = (age.float() * vf).sum(-1) / vf.sum(-1).clamp_min(1.0) / 100.0
+        req = requests.reshape(-1).float()
+        rate = torch.where(req > 0, hits.reshape(-1).float() / req.clamp_min(1.0), zeros)
+    probe = zeros if available is None else available.reshape(-1).float()
+    return torch.cat((onehot, torch.stack((filled, rate, mean_age, probe), dim=-1)), dim=-1)
+
+
+def geometric_prior(grid: int) -> torch.Tensor:
+    """``g`` ``[grid * grid]``: 1 at the image centre falling to 0 at the corners (a centre prior)."""
+    c = (grid - 1) / 2
+    r, col = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+    d2 = ((r - c) ** 2 + (col - c) ** 2).float().reshape(-1)
+    return 1.0 - d2 / max(float(d2.max()), 1.0)
+
+
+def cache_gate(logit: torch.Tensor, t_cache: float) -> torch.Tensor:
+    """Eq. cache_gate: ``p_cache = sigmoid((w^T c + b) / T_cache)`` from the logit ``w^T c + b``."""
+    return torch.sigmoid(logit / t_cache)
+
+
+def token_keep_scores(
+    v_proj: torch.Tensor, c_proj: torch.Tensor, prior: torch.Tensor, gamma: torch.Tensor
+) -> torch.Tensor:
+    """Eq. tok_score: ``sigmoid(<W_v v_i, W_c c> + gamma g_i)``, ``[B, N]``.
+
+    ``v_proj`` ``[B, N, r]`` = ``W_v v_i``; ``c_proj`` ``[B, r]`` = ``W_c c`` (already scaled by
+    ``1 / sqrt(r)`` in :class:`ActionPriorRouter`, which keeps the initial logits near 0).
+    """
+    return torch.sigmoid((v_proj @ c_proj[..., None])[..., 0] + gamma * prior)
+
+
+def layer_gates(logits: torch.Tensor) -> torch.Tensor:
+    """Eq. lay_gate: ``p_lay = sigmoid(W_l c + b_l)``, ``[B, L]``."""
+    return torch.sigmoid(logits)
+
+
+class ActionPriorRouter(nn.Module):
+    """The AC² router (eq. cond_fuse and the three gate heads).
+
+    Args:
+        vla_config: the teacher's :class:`VLAConfig` (width ``d``, ``N_v``, ``L``, action size).
+        config: :class:`RouterConfig`.
+
+    ``forward(V, E, text_mask, prev_action, step, cue, *, tokens=True, layers=True)`` takes the
+    vision tokens ``V`` ``[B, N_v, d]``, the projected instruction tokens ``E`` ``[B, T, d]`` with
+    their mask, ``prev_action`` ``[B, A]`` (a(t-1), zeros at the first step), ``step`` ``[B, 1]``
+    (``step_count``) and the cache cue ``[B, cue_dim]`` (:func:`cache_cue`); everything is
+    detached. It returns :class:`RouterOutput`; the token and layer heads run only when asked
+    (``tokens`` / ``layers``), so an axis that is off costs nothing. With
+    ``config.action_context=False`` the action, step and cache inputs are dropped (the
+    visual-only router).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models import VLAConfig
+        >>> from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
+        >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2)
+        >>> r = ActionPriorRouter(cfg, RouterConfig(hidden=16, action_context=False))
+        >>> out = r(torch.randn(1, 100, 32), torch.randn(1, 4, 32), None, torch.zeros(1, 7),
+        ...         torch.zeros(1, 1), torch.zeros(1, r.cue_dim), tokens=False)
+        >>> out.token_scores is None, out.layer_probs.shape
+        (True, torch.Size([1, 2]))
+    """
+
+    def __init__(self, vla_config: VLAConfig, config: RouterConfig | None = None):
+        super().__init__()
+        self.vla_config = vla_config
+        self.config = cfg = RouterConfig() if config is None else config
+        d, r = vla_config.d_model, cfg.hidden
+        self.cue_dim = cfg.delta_bins + 4
+        self.psi_v = nn.Linear(d, r)
+        self.psi_u = nn.Linear(d, r)
+        n_in = 2
+        if cfg.action_context:
+            self.psi_a = nn.Linear(vla_config.action_dim, r)
+            self.psi_tau = nn.Linear(cfg.step_dim, r)
+            self.psi_c = nn.Linear(self.cue_dim, r)
+            n_in = 5
+        self.fuse = nn.Sequential(nn.Linear(n_in * r, r), nn.GELU(), nn.Linear(r, r))
+        self.cache_head = nn.Linear(r, 1)
+        self.token_v = nn.Linear(d, r, bias=False)  # W_v
+        self.token_c = nn.Linear(r, r, bias=False)  # W_c
+        self.prior_weight = nn.Parameter(torch.tensor(float(cfg.prior_weight_init)))
+        self.layer_head = nn.Linear(r, vla_config.n_layers)
+        self.register_buffer("prior", geometric_prior(vla_config.grid), persistent=False)
+        with torch.no_grad():
+            self.cache_head.bias.fill_(cfg.cache_bias_init)
+            self.layer_head.weight.mul_(0.1)
+            self.layer_head.bias.fill_(cfg.layer_bias_init)
+
+    def condition(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        prev_action: torch.Tensor,
+        step: torch.Tensor,
+        cue: torch.Tensor,
+    ) -> torch.Tensor:
+        """Eq. cond_fuse: the condition ``c_t`` ``[B, hidden]`` (inputs detached)."""
+        V, E = V.detach(), E.detach()
+        parts = [self.psi_v(pool_vision(V)), self.psi_u(pool_text(E, text_mask))]
+        if self.config.action_context:
+            emb = step_embedding(step.detach(), self.config.step_dim, self.config.max_steps)
+            parts += [
+                self.psi_a(prev_action.detach().to(V.dtype)),
+                self.psi_tau(emb.to(V.dtype)),
+                self.psi_c(cue.detach().to(V.dtype)),
+            ]
+        return self.fuse(torch.cat(parts, dim=-1))
+
+    def forward(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        prev_action: torch.Tensor,
+        step: torch.Tensor,
+        cue: torch.Tensor,
+        *,
+        cache: bool = True,
+        tokens: bool = True,
+        layers: bool = True,
+    ) -> RouterOutput:
+        c = self.condition(V, E, text_mask, prev_action, step, cue)
+        p_cache = cache_gate(self.cache_head(c), self.config.t_cache) if cache else None
+        scores = None
+        if tokens:
+            c_proj = self.token_c(c) / math.sqrt(self.config.hidden)
+            scores = token_keep_scores(
+                self.token_v(V.detach()), c_proj, self.prior, self.prior_weight
+            )
+        probs = layer_gates(self.layer_head(c)) if layers else None
+        return RouterOutput(p_cache, scores, probs, c)
+
+    def flops(
+        self,
+        n_vision: int | None = None,
+        *,
+        cache: bool = True,
+        tokens: bool = True,
+        layers: bool = True,
+    ) -> int:
+        """Analytic FLOPs of one forward for one sample (matrix products, 2 per multiply-add),
+        with the heads that run (``cache``/``tokens``/``layers``)."""
+        cfg, vc = self.config, self.vla_config
+        d, r, n = vc.d_model, cfg.hidden, vc.n_vision if n_vision is None else n_vision
+        total = 2 * 2 * d * r  # psi_v, psi_u
+        n_in = 2
+        if cfg.action_context:
+            total += 2 * r * (vc.action_dim + cfg.step_dim + self.cue_dim)
+            n_in = 5
+        total += 2 * (n_in * r * r + r * r)  # fusion MLP
+        total += 2 * r if cache else 0  # cache head
+        total += 2 * r * vc.n_layers if layers else 0  # layer head
+        if tokens:
+            total += 2 * n * d * r + 2 * r * r + 2 * n * r  # W_v V, W_c c, the dot products
+        return total

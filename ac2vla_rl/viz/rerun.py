@@ -1,0 +1,750 @@
+"""Rerun recordings of closed-loop rollouts: token maps, gate timelines and cache hits.
+
+A recording shows, step by step, what the router decided (the paper's Figures 3 and 4): the camera
+image with the vision-token keep scores as a heatmap and the kept tokens as a mask, one timeline
+per backbone layer gate, the cache gate with its requests and hits, the step's kept-token count,
+executed layers and FLOPs, the action and the previous action. A dense policy writes the same keys
+(everything kept), so dense and routed runs are recorded, and compared, alike.
+
+Log after the fact from a rollout (``env.rollout(...)`` or a collector batch) with
+:func:`log_rollout`, or live, one step at a time, with a :class:`RerunLogger`. Both write the same
+entity paths; :func:`make_blueprint` lays the viewer out as camera | layer gates | cache.
+
+Entity paths (under ``<method>/`` when a ``method`` is given, e.g. ``dense/camera/image``):
+
+=========================  ==================================================================
+``camera/image``           ``pixels`` (uint8 RGB, as the policy saw it)
+``camera/token_scores``    ``("gates", "tokens")`` [N_v] keep scores, a heatmap over the image at
+                           patch resolution (RGBA overlay, viridis, half transparent)
+``camera/token_mask``      ``("route", "token_mask")`` [N_v]: pruned patches darkened (RGBA)
+``gates/layers``           ``("gates", "layers")`` [L], one series per layer (``L0`` ... ``L{L-1}``)
+``gates/layers_bar``       the same step's layer gates as a bar chart
+``gates/cache``            ``("gates", "cache")`` p_cache
+``route/cache_request``    ``("route", "cache_request")`` as 0/1
+``route/cache_hit``        ``("route", "cache_hit")`` as 0/1
+``route/tokens_kept``      number of kept vision tokens (sum of ``token_mask``)
+``route/layers_run``       number of executed layers (sum of ``("route", "layer_mask")``)
+``route/flops``            ``("route", "flops")`` in GFLOP
+``action``                 ``action`` [A] (series ``x y z rx ry rz gripper`` for A = 7)
+``prev_action``            ``prev_action`` [A] (a(t-1); zeros at an episode's first step; taken
+                           from the previous logged action when the rollout lacks the key)
+``episode``                text log: each episode's start (task, instruction, seed, method) and
+                           end (length, success)
+=========================  ==================================================================
+
+Timelines: ``step`` (a global, increasing step index across a recording's episodes, so episodes
+never overlap), ``episode`` (episode index) and ``episode_step`` (step within the episode).
+
+The grid of the token maps is ``sqrt(N_v)`` patches per side; the patch size is
+``image_size // grid`` and the remainder is cropped centrally, as the model does (84 px, patch 8:
+a 10 x 10 grid over the central 80 x 80 pixels). ``RobosuiteEnv`` already flips robosuite's
+bottom-up frames, so ``pixels`` are shown as they are; pass ``flip_images=True`` for raw
+(upside-down) robosuite frames.
+
+Examples:
+    >>> import os, tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> from ac2vla_rl.viz import RerunLogger
+    >>> path = os.path.join(tempfile.mkdtemp(), "run.rrd")
+    >>> step = TensorDict({
+    ...     "pixels": torch.zeros(3, 84, 84, dtype=torch.uint8), "task_id": torch.tensor([0]),
+    ...     "action": torch.zeros(7), ("gates", "tokens"): torch.rand(100),
+    ...     ("route", "token_mask"): torch.rand(100) > 0.6, ("gates", "layers"): torch.ones(8),
+    ...     ("route", "layer_mask"): torch.ones(8, dtype=torch.bool),
+    ...     ("gates", "cache"): torch.zeros(1), ("route", "cache_request"): torch.zeros(1).bool(),
+    ...     ("route", "cache_hit"): torch.zeros(1).bool(), ("route", "flops"): torch.ones(1),
+    ... }, [])
+    >>> with RerunLogger(path) as logger:
+    ...     for _ in range(3):
+    ...         logger.log_step(step)
+    >>> logger.step, os.path.getsize(path) > 0
+    (3, True)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import uuid
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import torch
+from tensordict import TensorDictBase
+
+__all__ = [
+    "ENTITY_PATHS",
+    "STEP_ENTITY_PATHS",
+    "TIMELINES",
+    "RerunLogger",
+    "close_recording",
+    "log_rollout",
+    "make_blueprint",
+    "open_recording",
+    "token_geometry",
+    "token_overlay",
+]
+
+#: entity paths and what they hold (relative to the method prefix, when there is one)
+ENTITY_PATHS: dict[str, str] = {
+    "camera/image": "pixels, uint8 RGB",
+    "camera/token_scores": "('gates', 'tokens') keep scores as a heatmap over the image",
+    "camera/token_mask": "('route', 'token_mask'): pruned patches darkened",
+    "gates/layers": "('gates', 'layers'), one series per layer",
+    "gates/layers_bar": "this step's layer gates as a bar chart",
+    "gates/cache": "('gates', 'cache') p_cache",
+    "route/cache_request": "('route', 'cache_request') as 0/1",
+    "route/cache_hit": "('route', 'cache_hit') as 0/1",
+    "route/tokens_kept": "number of kept vision tokens",
+    "route/layers_run": "number of executed layers",
+    "route/flops": "('route', 'flops') in GFLOP",
+    "action": "action",
+    "prev_action": "prev_action (a(t-1))",
+    "episode": "episode boundaries and the task's instruction (text log)",
+}
+#: the entity paths that receive data at every logged step (all but ``episode``)
+STEP_ENTITY_PATHS: tuple[str, ...] = tuple(p for p in ENTITY_PATHS if p != "episode")
+#: the recording's timelines
+TIMELINES = ("step", "episode", "episode_step")
+
+_ACTION_NAMES7 = ("x", "y", "z", "rx", "ry", "rz", "gripper")
+_METHOD_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+_HEAT_ALPHA = 128
+_PRUNED_RGBA = (0, 0, 0, 180)
+
+# the td keys each part of a step reads
+_KEYS: dict[str, Any] = {
+    "pixels": "pixels",
+    "tokens": ("gates", "tokens"),
+    "token_mask": ("route", "token_mask"),
+    "layers": ("gates", "layers"),
+    "layer_mask": ("route", "layer_mask"),
+    "p_cache": ("gates", "cache"),
+    "cache_request": ("route", "cache_request"),
+    "cache_hit": ("route", "cache_hit"),
+    "flops": ("route", "flops"),
+    "action": "action",
+    "prev_action": "prev_action",
+    "task_id": "task_id",
+    "is_init": "is_init",
+    "done": ("next", "done"),
+    "success": ("next", "success"),
+}
+
+
+def _viridis_lut() -> np.ndarray:
+    anchors = np.array(
+        [
+            (68, 1, 84),
+            (71, 44, 122),
+            (59, 81, 139),
+            (44, 113, 142),
+            (33, 144, 141),
+            (39, 173, 129),
+            (92, 200, 99),
+            (170, 220, 50),
+            (253, 231, 37),
+        ],
+        dtype=np.float64,
+    )
+    x = np.linspace(0.0, 1.0, 256)
+    xp = np.linspace(0.0, 1.0, len(anchors))
+    rgb = np.stack([np.interp(x, xp, anchors[:, c]) for c in range(3)], axis=1)
+    lut = np.empty((256, 4), dtype=np.uint8)
+    lut[:, :3] = np.round(rgb).astype(np.uint8)
+    lut[:, 3] = _HEAT_ALPHA
+    return lut
+
+
+_LUT = _viridis_lut()
+_GEOMETRY_CACHE: dict[tuple[int, int, int], np.ndarray] = {}
+
+
+def token_geometry(n_tokens: int, height: int, width: int) -> tuple[int, int, int, int]:
+    """The patch grid of ``n_tokens`` vision tokens over an image of ``height`` x ``width``.
+
+    Returns ``(grid, patch, top, left)``: ``grid`` patches per side (``n_tokens = grid**2``),
+    the patch size in pixels and the offsets of the centrally cropped grid (the model crops the
+    remainder ``size % patch`` centrally).
+
+    Raises:
+        ValueError: ``n_tokens`` is not a perfect square or the grid does not fit the image.
+
+    Examples:
+        >>> from ac2vla_rl.viz import token_geometry
+        >>> token_geometry(100, 84, 84)
+        (10, 8, 2, 2)
+    """
+    grid = math.isqrt(int(n_tokens))
+    if n_tokens < 1 or grid * grid != n_tokens:
+        raise ValueError(
+            f"the token maps need a square patch grid: {n_tokens} vision tokens is not a perfect "
+            "square (accepted: grid * grid tokens, e.g. 100 for a 10 x 10 grid)"
+        )
+    side = min(height, width)
+    if grid > side:
+        raise ValueError(f"a {grid} x {grid} patch grid does not fit a {height} x {width} image")
+    patch = side // grid
+    used = grid * patch
+    return grid, patch, (height - used) // 2, (width - used) // 2
+
+
+def _token_index_map(n_tokens: int, height: int, width: int) -> np.ndarray:
+    """[H, W] int: the token index of each pixel, ``n_tokens`` outside the cropped grid."""
+    key = (n_tokens, height, width)
+    if key not in _GEOMETRY_CACHE:
+        grid, patch, top, left = token_geometry(n_tokens, height, width)
+        index = np.full((height, width), n_tokens, dtype=np.int64)
+        cells = np.arange(n_tokens).reshape(grid, grid)
+        block = np.repeat(np.repeat(cells, patch, axis=0), patch, axis=1)
+        index[top : top + grid * patch, left : left + grid * patch] = block
+        _GEOMETRY_CACHE[key] = index
+    return _GEOMETRY_CACHE[key]
+
+
+def token_overlay(values: np.ndarray | torch.Tensor, height: int, width: int) -> np.ndarray:
+    """An RGBA overlay [H, W, 4] uint8 of per-token values at patch resolution.
+
+    Float ``values`` (keep scores, clipped to [0, 1]) become a half-transparent viridis heatmap;
+    bool ``values`` (the kept-token mask) darken the pruned patches and leave kept ones clear.
+    Pixels outside the cropped patch grid stay transparent.
+
+    Examples:
+        >>> import numpy as np
+        >>> from ac2vla_rl.viz import token_overlay
+        >>> heat = token_overlay(np.linspace(0, 1, 100), 84, 84)
+        >>> heat.shape, heat[0, 0, 3], heat[2, 2, 3]
+        ((84, 84, 4), np.uint8(0), np.uint8(128))
+        >>> mask = token_overlay(np.arange(100) % 2 == 0, 84, 84)
+        >>> mask[2, 2, 3], mask[2, 10, 3]  # token 0 kept, token 1 pruned
+        (np.uint8(0), np.uint8(180))
+    """
+    if isinstance(values, torch.Tensor):
+        values = _to_numpy(values)
+    values = np.asarray(values).reshape(-1)
+    index = _token_index_map(values.shape[0], height, width)
+    colors = np.zeros((values.shape[0] + 1, 4), dtype=np.uint8)  # last row: outside the grid
+    if values.dtype == np.bool_:
+        colors[:-1][~values] = _PRUNED_RGBA
+    else:
+        scaled = np.nan_to_num(values.astype(np.float64), nan=0.0).clip(0.0, 1.0) * 255.0
+        colors[:-1] = _LUT[np.round(scaled).astype(np.int64)]
+    return colors[index]
+
+
+def _to_numpy(value: torch.Tensor) -> np.ndarray:
+    value = value.detach()
+    if value.is_floating_point() and value.dtype not in (torch.float32, torch.float64):
+        value = value.float()
+    return value.cpu().numpy()
+
+
+def _check_method(method: str | None) -> str:
+    if method is None or method == "":
+        return ""
+    if not isinstance(method, str) or not _METHOD_RE.match(method):
+        raise ValueError(
+            f"method must be a plain entity-path segment (letters, digits, '_' or '-'), "
+            f"got {method!r}"
+        )
+    return method + "/"
+
+
+def _method_layout(method: str | None) -> rrb.Container:
+    root = _check_method(method)
+
+    def path(p: str) -> str:
+        return "/" + root + p
+
+    camera = rrb.Vertical(
+        rrb.Spatial2DView(
+            origin=path("camera"),
+            contents=[path("camera/image"), path("camera/token_scores")],
+            name="camera · token keep scores",
+        ),
+        rrb.Spatial2DView(
+            origin=path("camera"),
+            contents=[path("camera/image"), path("camera/token_mask")],
+            name="camera · kept tokens",
+        ),
+    )
+    unit = rrb.ScalarAxis(range=(-0.05, 1.05))
+    gates = rrb.Vertical(
+        rrb.TimeSeriesView(
+            origin=path("gates/layers"), name="layer gates (per layer)", axis_y=unit
+        ),
+        rrb.BarChartView(origin=path("gates/layers_bar"), name="layer gates (this step)"),
+        row_shares=[3, 2],
+    )
+    cache = rrb.Vertical(
+        rrb.TimeSeriesView(
+            origin="/" + root.rstrip("/") if root else "/",
+            contents=[path("gates/cache"), path("route/cache_request"), path("route/cache_hit")],
+            name="cache: p_cache, requests, hits",
+            axis_y=unit,
+        ),
+        rrb.TimeSeriesView(
+            origin=path("route"),
+            contents=[path("route/tokens_kept"), path("route/layers_run")],
+            name="tokens kept, layers run",
+        ),
+        rrb.TimeSeriesView(origin=path("route/flops"), name="GFLOP per step"),
+    )
+    bottom = rrb.Horizontal(
+        rrb.TimeSeriesView(origin=path("action"), name="action"),
+        rrb.TimeSeriesView(origin=path("prev_action"), name="prev_action"),
+        rrb.TextLogView(origin=path("episode"), name="episodes"),
+    )
+    top = rrb.Horizontal(camera, gates, cache, column_shares=[1.2, 1.0, 1.0])
+    return rrb.Vertical(top, bottom, row_shares=[3, 1], name=method or "rollout")
+
+
+def make_blueprint(methods: Sequence[str | None] = (None,)) -> rrb.Blueprint:
+    """The viewer layout: camera with token maps | layer gates | cache, then action and episodes.
+
+    One tab per method when several are given (their entity paths prefixed by the method).
+
+    Examples:
+        >>> from ac2vla_rl.viz import make_blueprint
+        >>> bp = make_blueprint(["dense", "routed"])
+    """
+    methods = list(methods) or [None]
+    layouts = [_method_layout(m) for m in methods]
+    body = layouts[0] if len(layouts) == 1 else rrb.Tabs(*layouts)
+    return rrb.Blueprint(
+        body,
+        rrb.TimePanel(timeline="step"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+    )
+
+
+def open_recording(
+    path: str | os.PathLike | None = None,
+    *,
+    spawn: bool = False,
+    methods: Sequence[str | None] = (None,),
+    application_id: str = "ac2vla_rl",
+    recording_id: str | None = None,
+) -> rr.RecordingStream:
+    """A new Rerun recording stream writing to ``path`` (an ``.rrd`` file) or a spawned viewer.
+
+    The default layout (:func:`make_blueprint` of ``methods``) is stored with the recording. Close
+    it with :func:`close_recording` (it writes the file's footer).
+
+    Raises:
+        ValueError: neither or both of ``path`` and ``spawn``.
+
+    Examples:
+        >>> import os, tempfile
+        >>> from ac2vla_rl.viz import close_recording, open_recording
+        >>> rec = open_recording(os.path.join(tempfile.mkdtemp(), "run.rrd"))
+        >>> close_recording(rec)
+    """
+    if (path is None) == (not spawn):
+        raise ValueError(
+            "open_recording needs exactly one target: a path to an .rrd file or spawn=True "
+            f"(got path={path!r}, spawn={spawn})"
+        )
+    for m in methods:
+        _check_method(m)
+    rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
+    blueprint = make_blueprint(methods)
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(path, default_blueprint=blueprint)
+    else:
+        rec.spawn(default_blueprint=blueprint)
+    return rec
+
+
+def close_recording(recording: rr.RecordingStream) -> None:
+    """Flush a recording and close its sink (an ``.rrd`` file is complete afterwards)."""
+    recording.flush()
+    recording.disconnect()
+
+
+class RerunLogger:
+    """Logs a rollout step by step into a Rerun recording, under the documented entity paths.
+
+    Call :meth:`log_step` with each step's tensordict (after ``env.step``, so it holds the
+    observation the policy saw, the policy's outputs and ``("next", ...)``). Episodes start and end
+    by themselves: a step whose ``("next", "done")`` is set ends one (its success read from
+    ``("next", "success")``), and the next step starts another; :meth:`new_episode` starts one
+    explicitly (to record its seed, or to align several methods' episodes on the ``step``
+    timeline with ``start_step``).
+
+    Args:
+        recording: a ``rr.RecordingStream`` (shared, e.g. by one logger per method; the caller
+            closes it), or a path to an ``.rrd`` file, or ``None`` with ``spawn=True`` (the
+            logger opens the recording and :meth:`close` closes it).
+
+    Keyword Args:
+        method: entity-path prefix (``"dense"`` logs ``dense/camera/image``, ...); ``None``
+            logs the paths as documented.
+        spawn: open a viewer instead of a file (with ``recording=None``).
+        flip_images: flip ``pixels`` upside down (raw robosuite frames; ``RobosuiteEnv``'s are
+            already right side up).
+
+    Keys read (missing gate/route keys are skipped, with one warning): ``pixels`` uint8
+    ``[3, H, W]``, ``action``, ``prev_action``, ``task_id``, ``is_init``, ``("gates", ...)``,
+    ``("route", ...)``, ``("next", "done")``, ``("next", "success")``.
+
+    Examples:
+        >>> import os, tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from ac2vla_rl.viz import RerunLogger
+        >>> path = os.path.join(tempfile.mkdtemp(), "run.rrd")
+        >>> step = TensorDict({"pixels": torch.zeros(3, 16, 16, dtype=torch.uint8),
+        ...                    "task_id": torch.tensor([0]), "action": torch.zeros(7),
+        ...                    ("next", "done"): torch.tensor([True])}, [])
+        >>> logger = RerunLogger(path, method="dense")
+        >>> logger.new_episode("Lift", seed=3)
+        >>> logger.log_step(step)  # done: ends episode 0 (a warning names the missing keys)
+        >>> logger.log_step(step)  # starts episode 1
+        >>> logger.close()
+        >>> logger.step, logger.episode
+        (2, 1)
+    """
+
+    def __init__(
+        self,
+        recording: rr.RecordingStream | str | os.PathLike | None = None,
+        *,
+        method: str | None = None,
+        spawn: bool = False,
+        flip_images: bool = False,
+    ) -> None:
+        self.prefix = _check_method(method)
+        self.method = method or None
+        if isinstance(recording, rr.RecordingStream):
+            if spawn:
+                raise ValueError("spawn=True opens a new recording: pass recording=None with it")
+            self.recording = recording
+            self._owns = False
+        elif recording is None and not spawn:
+            raise ValueError(
+                "RerunLogger needs a target: a rr.RecordingStream, a path to an .rrd file, "
+                "or spawn=True"
+            )
+        else:
+            self.recording = open_recording(recording, spawn=spawn, methods=(method,))
+            self._owns = True
+        self.flip_images = bool(flip_images)
+        #: the global ``step`` index the next logged step gets
+        self.step = 0
+        #: the current (or last) episode's index; -1 before the first one
+        self.episode = -1
+        self.episode_step = 0
+        self._open = False
+        self._last_action: np.ndarray | None = None
+        self._styled: set[str] = set()
+        self._warned = False
+        self._closed = False
+
+    # -- episodes ------------------------------------------------------------------------
+    def new_episode(
+        self,
+        task: str | int | None = None,
+        *,
+        seed: int | None = None,
+        start_step: int | None = None,
+        note: str | None = None,
+    ) -> None:
+        """Start an episode (ending the open one, if any) and log its start as text.
+
+        Args:
+            task: task name or id, for the instruction text (``None``: read ``task_id`` at the
+                first step).
+            seed: the episode's seed, shown in the text.
+            start_step: the ``step`` of the episode's first step (default: right after the
+                previous one); at least the current step (episodes never overlap).
+            note: more text for the start line.
+        """
+        if self._open:
+            self.end_episode()
+        if start_step is not None:
+            if start_step < self.step:
+                raise ValueError(
+                    f"start_step {start_step} would overlap logged steps (accepted: >= {self.step})"
+                )
+            self.step = int(start_step)
+        self.episode += 1
+        self.episode_step = 0
+        self._open = True
+        self._last_action = None
+        self._pending_start = (task, seed, note)
+        if task is not None:
+            self._log_start()
+
+    def _log_start(self, task_id: int | None = None) -> None:
+        task, seed, note = self._pending_start
+        self._pending_start = None
+        parts = [f"episode {self.episode} start"]
+        if task is None and task_id is not None:
+            task = task_id
+        if task is not None:
+            from ac2vla_rl.envs import get_task
+
+            try:
+                spec = get_task(task)
+                parts.append(f"{spec.name}: {spec.instruction!r}")
+            except KeyError:
+                parts.append(f"task {task!r} (not registered)")
+        if seed is not None:
+            parts.append(f"seed {seed}")
+        if self.method:
+            parts.append(f"method {self.method}")
+        if note:
+            parts.append(note)
+        self._set_time()
+        self.recording.log(self.prefix + "episode", rr.TextLog(" · ".join(parts), level="INFO"))
+
+    def end_episode(self, success: bool | None = None) -> None:
+        """End the open episode and log its length (and success, when known) as text."""
+        if not self._open:
+            return
+        if getattr(self, "_pending_start", None) is not None:
+            self._log_start()
+        self._open = False
+        outcome = "" if success is None else (": success" if success else ": failure")
+        color = None if success is None else ((40, 200, 80) if success else (230, 80, 60))
+        self.recording.set_time("step", sequence=max(self.step - 1, 0))
+        self.recording.log(
+            self.prefix + "episode",
+            rr.TextLog(
+                f"episode {self.episode} end after {self.episode_step} steps{outcome}",
+                level="INFO",
+                color=color,
+            ),
+        )
+
+    # -- steps ---------------------------------------------------------------------------
+    def log_step(self, tensordict: TensorDictBase) -> None:
+        """Log one env step (a tensordict of batch size ``[]`` or ``[1]``)."""
+        if self._closed:
+            raise RuntimeError("this RerunLogger is closed")
+        if tensordict.batch_size.numel() != 1:
+            raise ValueError(
+                f"log_step logs one env's step, got batch size {list(tensordict.batch_size)}; "
+                "log td[i] with one logger (method) per env, or use log_rollout for rollouts"
+            )
+        arrays = {}
+        for name, key in _KEYS.items():
+            value = tensordict.get(key, None)
+            if value is not None:
+                arrays[name] = _to_numpy(value).reshape(1, *value.shape[tensordict.ndim :])
+        self._log_row(arrays, 0)
+
+    def _set_time(self) -> None:
+        rec = self.recording
+        rec.set_time("step", sequence=self.step)
+        rec.set_time("episode", sequence=max(self.episode, 0))
+        rec.set_time("episode_step", sequence=self.episode_step)
+
+    def _style(self, path: str, archetype: Any) -> None:
+        if path not in self._styled:
+            self._styled.add(path)
+            self.recording.log(self.prefix + path, archetype, static=True)
+
+    def _log_row(self, arrays: dict[str, np.ndarray], i: int, is_start: bool = False) -> None:
+        if "action" not in arrays:
+            raise ValueError("a logged step needs 'action' (the policy's output) in its tensordict")
+        if not self._open or is_start:
+            self.new_episode()
+        if getattr(self, "_pending_start", None) is not None:
+            task_id = int(arrays["task_id"][i].reshape(-1)[0]) if "task_id" in arrays else None
+            self._log_start(task_id)
+        missing = [n for n in ("pixels", "tokens", "token_mask", "layers", "p_cache") if n not in arrays]
+        if missing and not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"RerunLogger: the step has no {', '.join(repr(_KEYS[n]) for n in missing)}; "
+                "those entity paths are skipped (a DenseVLAPolicy or RoutedVLAPolicy writes them)",
+                stacklevel=3,
+            )
+        self._set_time()
+        rec, pre = self.recording, self.prefix
+        if "pixels" in arrays:
+            image = arrays["pixels"][i]
+            if image.ndim != 3 or image.shape[0] not in (1, 3, 4) or image.dtype != np.uint8:
+                raise ValueError(
+                    f"'pixels' must be uint8 [3, H, W] (channels first), got {image.dtype} "
+                    f"{list(image.shape)}"
+                )
+            image = image.transpose(1, 2, 0)
+            if self.flip_images:
+                image = image[::-1]
+            height, width = image.shape[:2]
+            rec.log(pre + "camera/image", rr.Image(np.ascontiguousarray(image)))
+            for name, path, order in (
+                ("tokens", "camera/token_scores", 1.0),
+                ("token_mask", "camera/token_mask", 2.0),
+            ):
+                if name in arrays:
+                    values = arrays[name][i].reshape(-1)
+                    if name == "token_mask":
+                        values = values.astype(bool)
+                    overlay = token_overlay(values, height, width)
+                    if self.flip_images:
+                        overlay = np.ascontiguousarray(overlay[::-1])
+                    rec.log(pre + path, rr.Image(overlay, draw_order=order))
+        if "layers" in arrays:
+            layers = arrays["layers"][i].reshape(-1).astype(np.float64)
+            self._style("gates/layers", rr.SeriesLines(names=[f"L{k}" for k in range(len(layers))]))
+            rec.log(pre + "gates/layers", rr.Scalars(layers))
+            rec.log(pre + "gates/layers_bar", rr.BarChart(layers))
+        for name, path in (("p_cache", "gates/cache"),):
+            if name in arrays:
+                self._style(path, rr.SeriesLines(names=["p_cache"]))
+                rec.log(pre + path, rr.Scalars(arrays[name][i].reshape(-1)[:1].astype(np.float64)))
+        for name, path, label in (
+            ("cache_request", "route/cache_request", "cache request"),
+            ("cache_hit", "route/cache_hit", "cache hit"),
+        ):
+            if name in arrays:
+                self._style(path, rr.SeriesLines(names=[label], interpolation_mode="StepAfter"))
+                rec.log(pre + path, rr.Scalars(arrays[name][i].reshape(-1)[:1].astype(np.float64)))
+        for name, path, label in (
+            ("token_mask", "route/tokens_kept", "tokens kept"),
+            ("layer_mask", "route/layers_run", "layers run"),
+        ):
+            if name in arrays:
+                count = float(arrays[name][i].astype(bool).sum())
+                self._style(path, rr.SeriesLines(names=[label], interpolation_mode="StepAfter"))
+                rec.log(pre + path, rr.Scalars([count]))
+        if "flops" in arrays:
+            self._style("route/flops", rr.SeriesLines(names=["GFLOP"]))
+            gflop = arrays["flops"][i].reshape(-1)[:1].astype(np.float64) / 1e9
+            rec.log(pre + "route/flops", rr.Scalars(gflop))
+        action = arrays["action"][i].reshape(-1).astype(np.float64)
+        if "prev_action" in arrays:
+            prev = arrays["prev_action"][i].reshape(-1).astype(np.float64)
+        elif self._last_action is not None:
+            prev = self._last_action
+        else:
+            prev = np.zeros_like(action)
+        names = list(_ACTION_NAMES7) if len(action) == 7 else [f"a{k}" for k in range(len(action))]
+        self._style("action", rr.SeriesLines(names=names))
+        self._style("prev_action", rr.SeriesLines(names=names))
+        rec.log(pre + "action", rr.Scalars(action))
+        rec.log(pre + "prev_action", rr.Scalars(prev))
+        self._last_action = action
+        self.step += 1
+        self.episode_step += 1
+        if "done" in arrays and bool(arrays["done"][i].any()):
+            success = bool(arrays["success"][i].any()) if "success" in arrays else None
+            self.end_episode(success)
+
+    # -- closing -------------------------------------------------------------------------
+    def close(self) -> None:
+        """End the open episode and flush; a recording this logger opened is closed."""
+        if self._closed:
+            return
+        if self._open:
+            self.end_episode()
+        if self._owns:
+            close_recording(self.recording)
+        else:
+            self.recording.flush()
+        self._closed = True
+
+    def __enter__(self) -> RerunLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _time_major(td: TensorDictBase) -> list[TensorDictBase]:
+    """Split a rollout into one time-major [T] tensordict per env."""
+    if td.ndim == 0:
+        raise ValueError("log_rollout needs a rollout with a time dimension, got batch size []")
+    if td.ndim == 1:
+        return [td]
+    names = td.names if td._has_names() else [None] * td.ndim
+    time_dim = names.index("time") if "time" in names else td.ndim - 1
+    td = td.transpose(time_dim, td.ndim - 1) if time_dim != td.ndim - 1 else td
+    flat = td.reshape(-1, td.shape[-1])
+    return [flat[b] for b in range(flat.shape[0])]
+
+
+def log_rollout(
+    rollout: TensorDictBase,
+    recording: rr.RecordingStream | str | os.PathLike | None = None,
+    *,
+    method: str | None = None,
+    spawn: bool = False,
+    task: str | int | None = None,
+    seed: int | None = None,
+    start_step: int | None = None,
+    flip_images: bool = False,
+) -> RerunLogger:
+    """Log a stored rollout (``env.rollout``'s ``[T]`` or a collector's ``[B, T]`` tensordict).
+
+    Episodes are split at ``("next", "done")`` (and ``is_init``); each env of a batched rollout
+    is logged after the previous one on the ``step`` timeline.
+
+    Args:
+        rollout: the rollout; the time dimension is the one named ``"time"`` or the last.
+        recording: as for :class:`RerunLogger` (a stream, a path, or ``None`` with ``spawn``).
+
+    Keyword Args:
+        method: entity-path prefix (several methods in one recording).
+        spawn: open a viewer (with ``recording=None``).
+        task: task name or id for the episode text (default: from ``task_id``).
+        seed: seed of the first episode, shown in its text.
+        start_step: ``step`` of the first logged step (default: 0).
+        flip_images: see :class:`RerunLogger`.
+
+    Returns:
+        The (closed) logger: ``logger.step`` steps were logged in ``logger.episode + 1``
+        episodes.
+
+    Examples:
+        >>> import os, tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from ac2vla_rl.viz import log_rollout
+        >>> done = torch.tensor([[False], [True], [False], [True]])
+        >>> td = TensorDict({"pixels": torch.zeros(4, 3, 16, 16, dtype=torch.uint8),
+        ...                  "action": torch.zeros(4, 7), ("gates", "tokens"): torch.ones(4, 4),
+        ...                  ("route", "token_mask"): torch.ones(4, 4, dtype=torch.bool),
+        ...                  ("gates", "layers"): torch.ones(4, 2), ("gates", "cache"): torch.zeros(4, 1),
+        ...                  ("next", "done"): done}, [4])
+        >>> logger = log_rollout(td, os.path.join(tempfile.mkdtemp(), "run.rrd"))
+        >>> logger.step, logger.episode + 1
+        (4, 2)
+    """
+    if not isinstance(rollout, TensorDictBase):
+        raise TypeError(f"log_rollout needs a TensorDict rollout, got {type(rollout).__name__}")
+    logger = RerunLogger(recording, method=method, spawn=spawn, flip_images=flip_images)
+    if start_step is not None:
+        logger.step = int(start_step)
+    try:
+        first = True
+        for env_td in _time_major(rollout):
+            arrays = {}
+            for name, key in _KEYS.items():
+                value = env_td.get(key, None)
+                if value is not None:
+                    arrays[name] = _to_numpy(value)
+            steps = env_td.shape[0]
+            done = arrays.get("done")
+            init = arrays.get("is_init")
+            for t in range(steps):
+                start = t == 0 or (done is not None and bool(done[t - 1].any()))
+                start = start or (init is not None and bool(init[t].any()))
+                if start:
+                    logger.new_episode(task, seed=seed if first else None)
+                    first = False
+                logger._log_row(arrays, t)
+    finally:
+        logger.close()
+    return logger
