@@ -19,7 +19,7 @@ import ac2vla_rl
 from ac2vla_rl.cli import parse_options
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, evaluate_success
-from ac2vla_rl.policy import DenseVLAPolicy
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 
 @dataclass
@@ -42,15 +42,54 @@ class EvaluateOptions:
         default=False, metadata={"help": "CogACT adaptive ensembling of overlapping chunks"}
     )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
+    mode: str = field(
+        default="dense",
+        metadata={
+            "help": "dense (DenseVLAPolicy) or a routed mode: routed, cache, tokens, layers, "
+            "or a '+' combination (RoutedVLAPolicy)"
+        },
+    )
+    method: str = field(
+        default="ac2",
+        metadata={
+            "help": "routing method: ac2, visual-only, fastv-style, visual-similarity-cache, "
+            "static-layer-drop"
+        },
+    )
+    router: str | None = field(
+        default=None, metadata={"help": "router checkpoint (none: an untrained router)"}
+    )
+    keep_ratio: float = field(default=0.4, metadata={"help": "vision tokens kept when pruning"})
+    tau_cache: float = field(default=0.2, metadata={"help": "cache reuse request threshold"})
+    layers_skipped: int | None = field(
+        default=None,
+        metadata={"help": "force this many layers skipped per step (none: the router's gates)"},
+    )
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
-    dense = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
-    policy = BlindPolicy(dense) if opts.blind else dense
-    image_size = dense.model.config.image_size
+    routed = opts.mode != "dense" or opts.router is not None or opts.method != "ac2"
+    if routed:
+        if opts.ensemble:
+            raise SystemExit("--ensemble is only available for the dense policy")
+        base = RoutedVLAPolicy.from_checkpoint(
+            opts.checkpoint,
+            opts.router,
+            mode=opts.mode,
+            method=opts.method,
+            keep_ratio=opts.keep_ratio,
+            tau_cache=opts.tau_cache,
+            num_layers_skipped=opts.layers_skipped,
+        )
+    else:
+        base = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
+    policy = BlindPolicy(base) if opts.blind else base
+    image_size = base.config.image_size
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
+    if routed:
+        tag += f"_{opts.method}_{opts.mode}"
     results = {}
     for task in opts.tasks:
         res = evaluate_success(
@@ -67,7 +106,9 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         print(
             f"{task:13s} {tag}: {res['successes']}/{res['episodes']} = "
             f"{100 * res['success_rate']:.0f}% (95% CI {100 * lo:.0f}-{100 * hi:.0f}%), "
-            f"mean length {res['mean_length']:.0f}, {res['wall_s']:.0f} s",
+            f"mean length {res['mean_length']:.0f}, {res['wall_s']:.0f} s, "
+            f"{res.get('flops_per_step', float('nan')) / 1e6:.0f} MFLOP/step, "
+            f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%",
             flush=True,
         )
     print(json.dumps({t: r["success_rate"] for t, r in results.items()}))

@@ -52,6 +52,15 @@ class BlindPolicy(TensorDictModuleBase):
         if hasattr(self.policy, "reset_noise"):
             self.policy.reset_noise(seed)
 
+    @property
+    def needs_cache(self) -> bool:
+        """The wrapped policy's (a routed policy reusing features needs the cache state)."""
+        return bool(getattr(self.policy, "needs_cache", False))
+
+    def cache_transform(self):
+        """The wrapped policy's cache transform."""
+        return self.policy.cache_transform()
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         blind = tensordict.copy()  # shallow: replacing entries leaves the caller's alone
         for key in self.image_keys:

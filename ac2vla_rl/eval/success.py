@@ -77,6 +77,22 @@ def make_eval_env(
     return env
 
 
+def _route_stats(td: TensorDictBase) -> dict[str, float]:
+    """Per-episode means of the route keys a (dense or routed) policy wrote."""
+    stats = {}
+    keys = td.keys(include_nested=True)
+    if ("route", "flops") in keys:
+        stats["flops_per_step"] = float(td["route", "flops"].double().mean())
+    if ("route", "cache_hit") in keys:
+        stats["cache_hit_rate"] = float(td["route", "cache_hit"].float().mean())
+        stats["cache_request_rate"] = float(td["route", "cache_request"].float().mean())
+    if ("route", "token_mask") in keys:
+        stats["tokens_kept"] = float(td["route", "token_mask"].float().sum(-1).mean())
+    if ("route", "layer_mask") in keys:
+        stats["layers_run"] = float(td["route", "layer_mask"].float().sum(-1).mean())
+    return stats
+
+
 def _run_episodes(
     policy: Callable[[TensorDictBase], TensorDictBase],
     task: str | int,
@@ -84,10 +100,12 @@ def _run_episodes(
     seed: int,
     env_options: dict[str, Any],
     threads: int | None = None,
-) -> list[tuple[bool, int]]:
+) -> list[tuple[bool, int, dict[str, float]]]:
     if threads is not None:
         torch.set_num_threads(threads)
     env = make_eval_env(task, **env_options)
+    if getattr(policy, "needs_cache", False):  # a routed policy reusing cognition features
+        env.append_transform(policy.cache_transform())
     horizon = env.base_env.horizon
     out = []
     try:
@@ -100,7 +118,7 @@ def _run_episodes(
                     horizon, policy, break_when_any_done=True, auto_cast_to_device=True
                 )
             success = bool(td["next", "success"].any())
-            out.append((success, int(td.shape[0])))
+            out.append((success, int(td.shape[0]), _route_stats(td)))
     finally:
         env.close()
     return out
@@ -140,7 +158,10 @@ def evaluate_success(
     Returns:
         ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
         ``, "episode_seeds", "episode_success": [bool], "lengths": [int], "mean_length",
-        "image_size", "max_steps", "wall_s"}``.
+        "image_size", "max_steps", "wall_s"}``, plus the step-weighted means of the route keys
+        the policy wrote: ``flops_per_step``, ``cache_hit_rate``, ``cache_request_rate``,
+        ``tokens_kept``, ``layers_run``. A policy with ``needs_cache`` True gets its
+        ``cache_transform()`` appended to each env.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -162,8 +183,9 @@ def evaluate_success(
             for block, fut in zip(blocks, futures, strict=True):
                 by_index.update(zip(block, fut.result(), strict=True))
         results = [by_index[i] for i in indices]
-    successes = [s for s, _ in results]
-    lengths = [n for _, n in results]
+    successes = [r[0] for r in results]
+    lengths = [r[1] for r in results]
+    stats = [r[2] for r in results]
     k = sum(successes)
     from ac2vla_rl.envs import get_task
 
@@ -182,6 +204,11 @@ def evaluate_success(
         "max_steps": max_steps,
         "wall_s": time.perf_counter() - start,
     }
+    for name in sorted(set().union(*stats)):
+        # step-weighted over all episodes
+        steps = sum(n for st, n in zip(stats, lengths, strict=True) if name in st)
+        total = sum(st[name] * n for st, n in zip(stats, lengths, strict=True) if name in st)
+        summary[name] = total / max(steps, 1)
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -529,6 +529,7 @@ class RoutedVLA(nn.Module):
                 layer_mask[miss] = lmask
         if bool(hit.any()):
             z[hit] = z_hit[hit].to(z.dtype)
+            flops[hit] -= 2 * cfg.proprio_dim * cfg.d_model  # the proprio token was not built
             token_mask[hit] = False
             layer_mask[hit] = False
 

@@ -243,6 +243,11 @@ class RoutedVLAPolicy(TensorDictModuleBase):
         )
 
     @property
+    def needs_cache(self) -> bool:
+        """True when cache reuse is on: the env must carry :meth:`cache_transform`'s state."""
+        return "cache" in self.model.axes
+
+    @property
     def config(self) -> VLAConfig:
         """The teacher's configuration."""
         return self.model.config

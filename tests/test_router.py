@@ -1,0 +1,553 @@
+"""The router and the three ways of saving compute (issue 6 acceptance tests)."""
+
+from __future__ import annotations
+
+import doctest
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase, TransformedEnv
+
+from ac2vla_rl.models import Backbone, DenseVLA, VLAConfig
+from ac2vla_rl.models.cache import (
+    cache_key,
+    cache_lookup,
+    cache_update,
+    delta_proxy,
+    hash_projection,
+    vision_hash,
+)
+from ac2vla_rl.models.compaction import compact, rope_align, soft_token_scale, topk_mask
+from ac2vla_rl.models.layer_skip import bin_gate, gated_residual, run_gated_blocks
+from ac2vla_rl.models.rope import default_positions
+from ac2vla_rl.models.routed import METHODS, CacheState, RoutedVLA, parse_axes
+from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, pool_vision
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
+from ac2vla_rl.transforms import ActionContextTransform
+
+TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
+
+
+def tiny_teacher(seed: int = 0, **kw) -> DenseVLA:
+    torch.manual_seed(seed)
+    return DenseVLA(VLAConfig(**{**TINY, **kw})).eval()
+
+
+def obs(batch: int, seed: int = 0, **extra) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict(
+        {
+            "pixels": torch.randint(0, 256, (batch, 3, 84, 84), generator=g, dtype=torch.uint8),
+            "proprio": torch.randn(batch, 9, generator=g),
+            "task_id": torch.randint(0, 4, (batch, 1), generator=g),
+            "prev_action": torch.rand(batch, 7, generator=g) * 2 - 1,
+            "action_delta": torch.randn(batch, 7, generator=g) * 0.1,
+            "step_count": torch.randint(0, 50, (batch, 1), generator=g),
+        },
+        [batch],
+    )
+    td.update(extra)
+    return td
+
+
+# -- compaction ---------------------------------------------------------------------------
+@pytest.mark.parametrize("ragged", [False, True])
+def test_compacted_forward_equals_masked_full_forward_float64(ragged):
+    torch.manual_seed(0)
+    cfg = VLAConfig(d_model=32, n_heads=4, n_layers=3)
+    bb = Backbone(cfg).double().eval()
+    b, n_v, n_t = 4, 20, 5
+    for trial in range(5):
+        V = torch.randn(b, n_v, 32, dtype=torch.float64)
+        rest = torch.randn(b, n_t + 2, 32, dtype=torch.float64)
+        scores = torch.rand(b, n_v)
+        if ragged:
+            keep = torch.rand(b, n_v) < 0.4
+            keep[:, 3] = True  # at least one token
+        else:
+            keep = topk_mask(scores, 0.3 + 0.1 * trial)
+        packed = compact(V, keep)
+        pos = rope_align(packed.index, packed.n_orig, n_t)
+        tokens = torch.cat((packed.tokens, rest), 1)
+        kpm = None
+        if packed.valid is not None:
+            kpm = torch.cat((packed.valid, torch.ones(b, n_t + 2, dtype=torch.bool)), 1)
+        out_c = bb(tokens, pos, kpm)
+        full_kpm = torch.cat((keep, torch.ones(b, n_t + 2, dtype=torch.bool)), 1)
+        out_f = bb(torch.cat((V, rest), 1), default_positions(n_v, n_t), full_kpm)
+        # the non-vision tokens (text, proprio, cognition) and every kept vision token agree
+        torch.testing.assert_close(out_c[:, -(n_t + 2) :], out_f[:, n_v:], atol=1e-5, rtol=0)
+        for i in range(b):
+            kept = packed.index[i][packed.valid[i]] if packed.valid is not None else packed.index[i]
+            n = kept.numel()
+            torch.testing.assert_close(out_c[i, :n], out_f[i, kept], atol=1e-5, rtol=0)
+
+
+def test_compaction_keeps_original_order_positions_and_at_least_one_token():
+    V = torch.arange(12.0).reshape(1, 6, 2)
+    mask = torch.tensor([[False, True, False, False, True, False]])
+    packed = compact(V, mask)
+    assert packed.index.tolist() == [[1, 4]] and packed.n_orig == 6
+    assert torch.equal(packed.tokens, V[:, [1, 4]])
+    assert rope_align(packed.index, 6, n_text=2).tolist() == [[2, 5, 7, 8, 9, 10]]
+    assert topk_mask(torch.rand(3, 10), 0.01).sum(-1).tolist() == [1, 1, 1]
+    with pytest.raises(ValueError, match="at least 1"):
+        compact(V, torch.zeros(1, 6, dtype=torch.bool))
+    with pytest.raises(ValueError, match="keep ratio"):
+        topk_mask(torch.rand(1, 4), 1.5)
+    with pytest.raises(ValueError, match="bool of shape"):
+        compact(V, torch.ones(1, 5, dtype=torch.bool))
+
+
+def test_soft_token_scale_multiplies_each_token_by_its_score():
+    e = torch.ones(2, 3, 4)
+    p = torch.tensor([[0.0, 0.5, 1.0], [1.0, 1.0, 0.25]])
+    assert torch.equal(soft_token_scale(e, p)[..., 0], p)
+
+
+# -- layer skipping -----------------------------------------------------------------------
+def test_subbatched_layer_skipping_equals_each_sample_alone():
+    torch.manual_seed(1)
+    cfg = VLAConfig(d_model=32, n_heads=2, n_layers=4)
+    bb = Backbone(cfg).double().eval()
+    b, s = 6, 9
+    h = torch.randn(b, s, 32, dtype=torch.float64)
+    pos = torch.arange(s).expand(b, s) + torch.randint(0, 5, (b, 1))
+    angles = bb.rope(pos, torch.float64)
+    gates = torch.rand(b, 4) < 0.5
+    gates[0] = False  # a sample that skips everything
+    gates[1] = True
+    out = run_gated_blocks(bb.blocks, h, angles, None, gates)
+    for i in range(b):
+        x = h[i : i + 1]
+        a = angles.index(slice(i, i + 1))
+        for layer, block in enumerate(bb.blocks):
+            if gates[i, layer]:
+                x = block(x, a, None)
+        torch.testing.assert_close(out[i : i + 1], x, atol=1e-12, rtol=0)
+    assert torch.equal(out[0], h[0])
+
+
+def test_skipped_layers_see_only_active_samples():
+    cfg = VLAConfig(d_model=16, n_heads=2, n_layers=2)
+    bb = Backbone(cfg).eval()
+    seen = []
+    bb.blocks[1].register_forward_hook(lambda m, args, out: seen.append(args[0].shape[0]))
+    gates = torch.tensor([[True, True], [True, False], [True, False]])
+    run_gated_blocks(bb.blocks, torch.randn(3, 5, 16), bb.rope(torch.arange(5)), None, gates)
+    assert seen == [1]
+    run_gated_blocks(
+        bb.blocks, torch.randn(3, 5, 16), bb.rope(torch.arange(5)), None, gates & False
+    )
+    assert seen == [1]  # a layer no sample runs is never called
+
+
+def test_bin_gate_threshold_caps_and_forced_budget():
+    p = torch.tensor([[0.9, 0.1, 0.2, 0.8], [0.4, 0.3, 0.2, 0.1]])
+    assert bin_gate(p).tolist() == [[True, False, False, True], [False] * 4]
+    assert bin_gate(p, max_skip=1).sum(-1).tolist() == [3, 3]
+    assert bin_gate(p, num_skip=1).tolist() == [
+        [True, False, True, True],
+        [True, True, True, False],
+    ]
+    h, f = torch.zeros(2, 3, 4), torch.ones(2, 3, 4)
+    assert gated_residual(h, f, torch.tensor([0.25, 1.0]))[:, 0, 0].tolist() == [0.25, 1.0]
+
+
+# -- router -------------------------------------------------------------------------------
+def test_router_heads_shapes_init_and_detached_inputs():
+    cfg = VLAConfig(**TINY)
+    router = ActionPriorRouter(cfg, RouterConfig(hidden=16))
+    V = torch.randn(2, cfg.n_vision, 32, requires_grad=True)
+    E = torch.randn(2, 5, 32, requires_grad=True)
+    out = router(
+        V, E, None, torch.zeros(2, 7), torch.tensor([[0], [9]]), torch.zeros(2, router.cue_dim)
+    )
+    assert out.p_cache.shape == (2, 1) and out.token_scores.shape == (2, 100)
+    assert out.layer_probs.shape == (2, 3) and bool((out.layer_probs > 0.95).all())
+    (out.token_scores.sum() + out.layer_probs.sum() + out.p_cache.sum()).backward()
+    assert V.grad is None and E.grad is None  # detached: no gradient into the backbone path
+    assert router.token_v.weight.grad is not None
+
+
+def test_router_pools_follow_the_paper():
+    V = torch.tensor([[[1.0, 0.0], [3.0, 4.0]]])
+    assert pool_vision(V).tolist() == [[2.5, 3.0]]  # (mean + max) / 2
+    E = torch.tensor([[[1.0], [3.0], [100.0]]])
+    mask = torch.tensor([[True, True, False]])
+    assert pool_text(E, mask).tolist() == [[2.5]]  # (last valid 3 + mean 2) / 2
+
+
+def test_action_context_changes_the_gates_and_visual_only_ignores_it():
+    cfg = VLAConfig(**TINY)
+    torch.manual_seed(0)
+    V, E = torch.randn(1, 100, 32), torch.randn(1, 4, 32)
+    for ctx, expect_change in ((True, True), (False, False)):
+        router = ActionPriorRouter(cfg, RouterConfig(hidden=16, action_context=ctx))
+        cue = torch.zeros(1, router.cue_dim)
+        a = router(V, E, None, torch.zeros(1, 7), torch.zeros(1, 1), cue)
+        b = router(V, E, None, torch.ones(1, 7), torch.full((1, 1), 7), cue)
+        changed = not torch.equal(a.token_scores, b.token_scores)
+        assert changed == expect_change
+
+
+# -- the routed policy ---------------------------------------------------------------------
+def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
+    teacher = tiny_teacher()
+    dense = DenseVLAPolicy(teacher, seed=3)
+    routed = RoutedVLAPolicy(
+        teacher, mode="routed", keep_ratio=1.0, tau_cache=1.0, max_layers_skipped=0, seed=3
+    )
+    td = obs(3)
+    cache = CacheState.empty(3, 4, 32)
+    for name, value in zip(("z", "key", "valid", "age", "hits", "requests"), cache, strict=True):
+        td["cache", name] = value
+    for step in range(3):
+        a = dense(td.clone())
+        r = routed(td.clone())
+        assert torch.equal(a["action"], r["action"]), step
+        assert torch.equal(a["action_chunk"], r["action_chunk"])
+        assert not r["route", "cache_request"].any() and r["route", "token_mask"].all()
+        assert r["route", "layer_mask"].all()
+        # the routed step counts the dense step plus the router and the cache key's hash
+        extra = routed.model.router.flops() + 2 * 32 * routed.model.hash_proj.shape[1]
+        torch.testing.assert_close(
+            r["route", "flops"] - a["route", "flops"],
+            torch.full((3, 1), float(extra)),
+            rtol=1e-5,
+            atol=4.0,
+        )
+
+
+def test_dense_mode_needs_no_action_context_and_writes_dense_gates():
+    teacher = tiny_teacher()
+    td = obs(2).exclude("prev_action", "action_delta", "step_count")
+    out = RoutedVLAPolicy(teacher, mode="dense", seed=0)(td)
+    assert out["route", "token_mask"].all() and out["route", "layer_mask"].all()
+    assert not out["route", "cache_hit"].any()
+    with pytest.raises(KeyError, match="ActionContextTransform"):
+        RoutedVLAPolicy(teacher, mode="tokens")(obs(2).exclude("prev_action"))
+    with pytest.raises(KeyError, match="CognitionCacheTransform"):
+        RoutedVLAPolicy(teacher, mode="cache")(obs(2))
+    with pytest.raises(ValueError, match="unknown mode"):
+        RoutedVLAPolicy(teacher, mode="fast")
+    with pytest.raises(ValueError, match="unknown method"):
+        RoutedVLAPolicy(teacher, method="fastv")
+
+
+def test_modes_parse_to_axes():
+    assert parse_axes("dense") == set() and parse_axes("routed") == {"cache", "tokens", "layers"}
+    assert parse_axes("tokens+layers") == {"tokens", "layers"}
+    assert set(METHODS) == {
+        "ac2",
+        "visual-only",
+        "fastv-style",
+        "visual-similarity-cache",
+        "static-layer-drop",
+    }
+
+
+def _count(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def test_flop_counter_drops_with_tokens_kept_and_layers_run_and_matches_route_flops():
+    teacher = tiny_teacher(n_layers=6, d_model=64, n_heads=4)
+    td = obs(1)
+    dense = RoutedVLAPolicy(teacher, mode="dense", seed=0)
+    f_dense = _count(lambda: dense(td.clone()))
+    backbone = {}
+    for keep in (1.0, 0.5, 0.2):
+        for skip in (0, 2, 4):
+            pol = RoutedVLAPolicy(
+                teacher, mode="tokens+layers", keep_ratio=keep, num_layers_skipped=skip, seed=0
+            )
+            out = pol(td.clone())
+            measured = _count(lambda pol=pol: pol(td.clone()))
+            # the policy's own count agrees with FlopCounterMode
+            assert abs(out["route", "flops"].item() - measured) / measured < 0.02
+            assert out["route", "token_mask"].sum().item() == max(1, round(keep * 100))
+            assert out["route", "layer_mask"].sum().item() == 6 - skip
+            backbone[keep, skip] = measured
+    # backbone FLOPs fall in proportion to the layers run and with the tokens kept
+    d = teacher.config.d_model
+    n_text = teacher.text.mask[td["task_id"].item()].sum().item()
+
+    def per_layer(keep: float) -> int:
+        s = round(keep * 100) + n_text + 2
+        return 2 * s * d * d * 12 + 4 * s * s * d
+
+    for keep in (1.0, 0.5, 0.2):
+        for skip in (2, 4):
+            assert backbone[keep, 0] - backbone[keep, skip] == skip * per_layer(keep)
+    for keep in (0.5, 0.2):
+        assert backbone[1.0, 0] - backbone[keep, 0] == 6 * (per_layer(1.0) - per_layer(keep))
+    assert backbone[0.2, 4] < 0.2 * f_dense
+
+
+def test_cache_hit_counts_no_backbone_flops_and_returns_the_stored_z():
+    teacher = tiny_teacher()
+    pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
+    td = obs(1)
+    for name, value in zip(
+        ("z", "key", "valid", "age", "hits", "requests"), CacheState.empty(1, 4, 32), strict=True
+    ):
+        td["cache", name] = value
+    first = pol(td.clone())
+    assert first["route", "cache_request"].item() and not first["route", "cache_hit"].item()
+    nxt = td.clone()
+    for name in ("z", "key", "valid", "age", "hits", "requests"):
+        nxt["cache", name] = first["next", "cache", name]
+    f_miss = _count(lambda: pol(td.clone()))
+    f_hit = _count(lambda: pol(nxt.clone()))
+    second = pol(nxt.clone())
+    assert second["route", "cache_hit"].item()
+    assert not second["route", "layer_mask"].any() and not second["route", "token_mask"].any()
+    stored = first["next", "cache", "z"][0, 0]
+    # the exact stored z: the DDIM chunk from the stored z equals the chunk from the hit
+    pol.reset_noise(5)
+    chunk_hit = pol(nxt.clone())["action_chunk"]
+    chunk_ref = pol.model.teacher.sample_actions(
+        stored[None], generator=torch.Generator().manual_seed(5)
+    )
+    assert torch.equal(chunk_hit, chunk_ref)
+    bb = sum(
+        2 * s * 32 * 32 * 12 + 4 * s * s * 32
+        for s in [100 + teacher.text.mask[td["task_id"].item()].sum().item() + 2] * 3
+    )
+    assert f_miss - f_hit == bb + 2 * 9 * 32  # a hit skips the backbone and its proprio token
+    assert second["route", "flops"].item() == pytest.approx(f_hit, rel=0.02)
+    assert (
+        second["next", "cache", "hits"].item() == 1
+        and second["next", "cache", "requests"].item() == 2
+    )
+
+
+def test_lru_cache_refreshes_hits_and_evicts_the_oldest():
+    k, d = 2, 3
+    z = torch.zeros(1, k, d)
+    key = torch.zeros(1, k, 2, dtype=torch.long)
+    valid = torch.zeros(1, k, dtype=torch.bool)
+    age = torch.zeros(1, k, dtype=torch.long)
+    none = torch.tensor([-1])
+    yes = torch.tensor([True])
+    state = (z, key, valid, age)
+    for i in (1, 2):
+        state = cache_update(
+            *state, torch.tensor([[0, i]]), torch.full((1, d), float(i)), hit_slot=none, write=yes
+        )
+    # a hit on key 1 refreshes it, so key 2 is the oldest and is evicted by key 3
+    hit, _, slot = cache_lookup(state[0], state[1], state[2], torch.tensor([[0, 1]]))
+    assert hit.item()
+    state = cache_update(
+        *state, torch.tensor([[0, 1]]), torch.zeros(1, d), hit_slot=slot, write=~hit
+    )
+    state = cache_update(
+        *state, torch.tensor([[0, 3]]), torch.full((1, d), 3.0), hit_slot=none, write=yes
+    )
+    keys = sorted(state[1][0, :, 1].tolist())
+    assert keys == [1, 3]
+    h1, z1, _ = cache_lookup(state[0], state[1], state[2], torch.tensor([[0, 1]]))
+    assert h1.item() and z1.tolist() == [[1.0] * d]
+
+
+def test_cache_key_joins_quantised_delta_and_vision_hash():
+    proj = hash_projection(8, 12, seed=0)
+    v = torch.randn(3, 8)
+    norm = delta_proxy(torch.tensor([[0.0] * 7, [0.3] + [0.0] * 6, [5.0] * 7]))
+    key = cache_key(norm, v, proj, num_bins=8, max_norm=1.0)
+    assert key[:, 0].tolist() == [0, 2, 7]
+    assert torch.equal(key[:, 1], vision_hash(v, proj))
+    assert bool((key[:, 1] >= 0).all())
+
+
+# -- closed loop through TorchRL envs: no hit crosses an env or an episode --------------
+class SceneEnv(EnvBase):
+    """Batched env whose image is fixed within an episode and changes at each reset.
+
+    ``scene`` ``[B, 1]`` counts resets of each env; env ``i``'s episodes last
+    ``lengths[i]`` steps. Two envs show the same image for the same scene number.
+    """
+
+    def __init__(self, lengths=(3, 5)):
+        super().__init__(batch_size=torch.Size([len(lengths)]))
+        b = len(lengths)
+        self.lengths = torch.tensor(lengths)
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, (b, 3, 84, 84), dtype=torch.uint8),
+            proprio=Unbounded((b, 9)),
+            task_id=Categorical(4, (b, 1), dtype=torch.long),
+            scene=Unbounded((b, 1), dtype=torch.long),
+            shape=(b,),
+        )
+        self.action_spec = Bounded(-1, 1, (b, 7))
+        self.reward_spec = Unbounded((b, 1))
+        self._t = torch.zeros(b, dtype=torch.long)
+        self._scene = torch.zeros(b, dtype=torch.long)
+
+    def _image(self, scene: torch.Tensor) -> torch.Tensor:
+        gens = [torch.Generator().manual_seed(int(s)) for s in scene]
+        return torch.stack(
+            [torch.randint(0, 256, (3, 84, 84), generator=g, dtype=torch.uint8) for g in gens]
+        )
+
+    def _obs(self):
+        b = self.batch_size[0]
+        return {
+            "pixels": self._image(self._scene),
+            "proprio": torch.zeros(b, 9),
+            "task_id": torch.zeros(b, 1, dtype=torch.long),
+            "scene": self._scene[:, None].clone(),
+        }
+
+    def _reset(self, td):
+        b = self.batch_size[0]
+        reset = (
+            torch.ones(b, dtype=torch.bool)
+            if td is None or "_reset" not in td.keys()
+            else td["_reset"].reshape(b)
+        )
+        self._scene = torch.where(reset, self._scene + 1, self._scene)
+        self._t = torch.where(reset, torch.zeros_like(self._t), self._t)
+        out = self._obs()
+        out["done"] = torch.zeros(b, 1, dtype=torch.bool)
+        out["terminated"] = torch.zeros(b, 1, dtype=torch.bool)
+        return TensorDict(out, self.batch_size)
+
+    def _step(self, td):
+        b = self.batch_size[0]
+        self._t += 1
+        done = (self._t >= self.lengths)[:, None]
+        out = self._obs()
+        out.update(reward=torch.zeros(b, 1), done=done, terminated=done.clone())
+        return TensorDict(out, self.batch_size)
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def test_closed_loop_hits_stay_within_their_env_and_episode():
+    teacher = tiny_teacher()
+    pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
+    env = TransformedEnv(SceneEnv((3, 5)))
+    env.append_transform(ActionContextTransform.with_step_counter(env))
+    env.append_transform(pol.cache_transform())
+    td = env.rollout(14, pol, break_when_any_done=False)
+    hit = td["route", "cache_hit"][..., 0]  # [B, T]
+    scene = td["scene"][..., 0]
+    step = td["step_count"][..., 0]
+    assert hit.any()
+    # the first step of every episode is a miss: nothing survives a reset
+    assert not hit[step == 0].any()
+    # each step's cache holds only what this env wrote earlier in this episode
+    valid_in = td["cache", "valid"]  # [B, T, K]
+    wrote = td["route", "cache_request"][..., 0] & ~hit
+    for b in range(2):
+        for t in range(td.shape[1]):
+            episode = (scene[b, :t] == scene[b, t]) & (step[b, :t] < step[b, t])
+            assert int(valid_in[b, t].sum()) <= int((wrote[b, :t] & episode).sum()), (b, t)
+            if hit[b, t]:
+                assert (wrote[b, :t] & episode).any(), (b, t)
+    # env 1 enters scene 2 at t=5, after env 0 cached scene 2 at t=3: still a miss
+    t5 = int(((scene[1] == 2) & (step[1] == 0)).nonzero()[0])
+    assert t5 == 5 and bool(wrote[0, 3]) and not bool(hit[1, t5])
+
+
+def test_hash_is_stable_under_tiny_noise_and_differs_between_scenes():
+    teacher = tiny_teacher()
+    routed = RoutedVLA(teacher)
+    g = torch.Generator().manual_seed(0)
+    px = torch.randint(0, 256, (64, 3, 84, 84), generator=g, dtype=torch.uint8)
+    V = teacher.encode_vision(px).detach()
+    v_bar = V.mean(1)
+    h = vision_hash(v_bar, routed.hash_proj, routed.hash_center)
+    noisy = vision_hash(
+        v_bar + 1e-4 * v_bar.std() * torch.randn(v_bar.shape, generator=g),
+        routed.hash_proj,
+        routed.hash_center,
+    )
+    stable = (h == noisy).float().mean().item()
+    distinct = h.unique().numel() / h.numel()
+    assert stable >= 0.95, stable
+    assert distinct >= 0.8, distinct
+
+
+def test_baseline_methods_run_and_decide_their_own_axis():
+    teacher = tiny_teacher(n_layers=4)
+    td = obs(2)
+    for name, value in zip(
+        ("z", "key", "valid", "age", "hits", "requests"), CacheState.empty(2, 4, 32), strict=True
+    ):
+        td["cache", name] = value
+    fast = RoutedVLAPolicy(teacher, method="fastv-style", keep_ratio=0.3, fastv_layer=1)(td.clone())
+    assert (
+        fast["route", "token_mask"].sum(-1).tolist() == [30, 30]
+        and fast["route", "layer_mask"].all()
+    )
+    static = RoutedVLAPolicy(teacher, method="static-layer-drop", static_drop=[1, 2])(td.clone())
+    assert static["route", "layer_mask"].tolist() == [[True, False, False, True]] * 2
+    sim = RoutedVLAPolicy(teacher, method="visual-similarity-cache")(td.clone())
+    assert sim["route", "cache_request"].all() and sim["route", "token_mask"].all()
+    vis = RoutedVLAPolicy(teacher, method="visual-only", keep_ratio=0.5, num_layers_skipped=1)(
+        td.clone()
+    )
+    assert vis["route", "token_mask"].sum(-1).tolist() == [50, 50]
+    assert vis["route", "layer_mask"].sum(-1).tolist() == [3, 3]
+
+
+def test_fastv_style_equals_dense_when_keeping_every_token():
+    teacher = tiny_teacher(n_layers=4)
+    td = obs(2)
+    dense = RoutedVLAPolicy(teacher, mode="dense", seed=1)(td.clone())
+    fast = RoutedVLAPolicy(teacher, method="fastv-style", keep_ratio=1.0, seed=1)(td.clone())
+    torch.testing.assert_close(dense["action_chunk"], fast["action_chunk"], atol=1e-5, rtol=0)
+
+
+def test_router_checkpoint_round_trip_and_teacher_mismatch(tmp_path):
+    teacher = tiny_teacher()
+    path = tmp_path / "dense.pt"
+    DenseVLAPolicy(teacher).save_checkpoint(path)
+    pol = RoutedVLAPolicy(teacher, mode="routed", seed=0)
+    with torch.no_grad():
+        pol.model.router.layer_head.bias.fill_(-3.0)
+    rpath = tmp_path / "router.pt"
+    pol.save_router(rpath, metadata={"note": "test"})
+    assert torch.load(rpath, weights_only=True)["format"] == "ac2vla_rl.router"
+    back = RoutedVLAPolicy.from_checkpoint(path, rpath, mode="routed", seed=0)
+    for a, b in zip(
+        pol.model.router.state_dict().values(), back.model.router.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b)
+    other = tmp_path / "other.pt"
+    DenseVLAPolicy(tiny_teacher(n_layers=2)).save_checkpoint(other)
+    with pytest.raises(ValueError, match="another teacher"):
+        RoutedVLAPolicy.from_checkpoint(other, rpath)
+    with pytest.raises(FileNotFoundError):
+        RoutedVLAPolicy.from_checkpoint(path, tmp_path / "missing.pt")
+
+
+def test_docstring_examples_run():
+    import ac2vla_rl.models.cache
+    import ac2vla_rl.models.compaction
+    import ac2vla_rl.models.layer_skip
+    import ac2vla_rl.models.routed
+    import ac2vla_rl.models.router
+    import ac2vla_rl.policy
+    import ac2vla_rl.policy.routed
+
+    for mod in (
+        ac2vla_rl.models.cache,
+        ac2vla_rl.models.compaction,
+        ac2vla_rl.models.layer_skip,
+        ac2vla_rl.models.routed,
+        ac2vla_rl.models.router,
+        ac2vla_rl.policy,
+        ac2vla_rl.policy.routed,
+    ):
+        result = doctest.testmod(mod)
+        assert result.failed == 0 and result.attempted > 0, mod.__name__
