@@ -78,7 +78,9 @@ class PretrainArgs:
     )
     task_weights: list[float] | None = field(
         default=None,
-        metadata={"help": "sampling weight per task id, e.g. 2 1 1 1 (default: uniform over frames)"},
+        metadata={
+            "help": "sampling weight per task id, e.g. 2 1 1 1 (default: uniform over frames)"
+        },
     )
     warmup_steps: int = field(default=200, metadata={"help": "linear learning-rate warm-up steps"})
     model: str = field(
