@@ -228,3 +228,49 @@ def test_docstring_examples_run():
         warnings.simplefilter("ignore")
         result = doctest.testmod(ac2vla_rl.bc)
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_warm_start_continues_from_the_checkpoint_weights(tmp_path):
+    first = train_bc(CFG, demos(), _opts(tmp_path / "a.pt", steps=4), instructions=["a"] * 4)
+    warm = train_bc(
+        None,
+        demos(),
+        BCOptions(steps=0, batch_size=4, progress=False, init_from=str(tmp_path / "a.pt")),
+    )
+    for key, value in first.model.state_dict().items():
+        assert torch.equal(value, warm.model.state_dict()[key]), key
+    # and trains on from there with its own optimizer and schedule
+    more = train_bc(
+        None,
+        demos(),
+        BCOptions(steps=3, batch_size=4, progress=False, init_from=str(tmp_path / "a.pt")),
+    )
+    assert more.step == 3
+    changed = [
+        k
+        for k, v in first.model.state_dict().items()
+        if not torch.equal(v, more.model.state_dict()[k])
+    ]
+    assert changed
+    with pytest.raises(ValueError, match="warm-start"):
+        train_bc(
+            VLAConfig(**{**CFG.to_dict(), "n_layers": 2}),
+            demos(),
+            BCOptions(steps=1, batch_size=4, progress=False, init_from=str(tmp_path / "a.pt")),
+        )
+
+
+def test_task_weights_set_how_often_each_task_is_drawn():
+    from ac2vla_rl.bc import _frame_weights
+
+    data = BCDataset.from_source(demos(n_episodes=4), chunk_len=CFG.chunk_len)
+    w = _frame_weights(data, [3, 1, 0, 1])
+    task = data.frames["task_id"].reshape(-1)
+    assert bool((w[task == 2] == 0).all()) and bool((w[task == 0] == 3).all())
+    drawn = torch.multinomial(w, 4000, replacement=True, generator=torch.Generator().manual_seed(0))
+    share = (task[drawn] == 0).float().mean().item()
+    assert abs(share - 0.6) < 0.05  # 3 / (3 + 1 + 0 + 1), equal frames per task
+    with pytest.raises(ValueError, match="task ids"):
+        _frame_weights(data, [1, 1])
+    with pytest.raises(ValueError, match="finite weights"):
+        _frame_weights(data, [1, -1, 1, 1])
