@@ -462,19 +462,42 @@ def test_hash_is_stable_under_tiny_noise_and_differs_between_scenes():
     teacher = tiny_teacher()
     routed = RoutedVLA(teacher)
     g = torch.Generator().manual_seed(0)
-    px = torch.randint(0, 256, (64, 3, 84, 84), generator=g, dtype=torch.uint8)
-    V = teacher.encode_vision(px).detach()
-    v_bar = V.mean(1)
-    h = vision_hash(v_bar, routed.hash_proj, routed.hash_center)
-    noisy = vision_hash(
-        v_bar + 1e-4 * v_bar.std() * torch.randn(v_bar.shape, generator=g),
-        routed.hash_proj,
-        routed.hash_center,
-    )
+    # scenes: a shared background with a bright square at random places
+    px = torch.full((64, 3, 84, 84), 90, dtype=torch.uint8)
+    for i in range(64):
+        y, x = torch.randint(0, 70, (2,), generator=g).tolist()
+        px[i, i % 3, y : y + 14, x : x + 14] = 250
+    routed.calibrate_hash(px)
+    v_bar = teacher.encode_vision(px).detach().mean(1)
+    h = vision_hash(v_bar, routed.hash_proj, routed.hash_center, routed.hash_scale)
+    noise = 1e-3 * v_bar.std() * torch.randn(v_bar.shape, generator=g)
+    noisy = vision_hash(v_bar + noise, routed.hash_proj, routed.hash_center, routed.hash_scale)
     stable = (h == noisy).float().mean().item()
-    distinct = h.unique().numel() / h.numel()
-    assert stable >= 0.95, stable
-    assert distinct >= 0.8, distinct
+    pairs = ~torch.eye(64, dtype=torch.bool)
+    differ = (h[:, None] != h[None, :])[pairs].float().mean().item()  # scene pairs told apart
+    assert stable >= 0.9, stable
+    assert differ >= 0.95, differ
+    # uncalibrated, the shared background dominates and scenes collide far more often
+    raw = vision_hash(v_bar, routed.hash_proj)
+    assert raw.unique().numel() < h.unique().numel()
+
+
+def test_calibration_travels_with_checkpoints(tmp_path):
+    from ac2vla_rl.policy import add_vision_pool_stats
+
+    teacher = tiny_teacher()
+    path = tmp_path / "dense.pt"
+    DenseVLAPolicy(teacher).save_checkpoint(path)
+    px = torch.randint(0, 256, (8, 3, 84, 84), dtype=torch.uint8)
+    with pytest.warns(UserWarning, match="uncalibrated"):
+        RoutedVLAPolicy.from_checkpoint(path, mode="cache")
+    stats = add_vision_pool_stats(path, px)
+    pol = RoutedVLAPolicy.from_checkpoint(path, mode="cache")
+    assert pol.model.hash_calibrated and torch.equal(pol.model.hash_center, stats["mean"])
+    pol.model.calibrate_hash(mean=torch.zeros(32), std=torch.full((32,), 2.0))
+    pol.save_router(tmp_path / "r.pt")
+    back = RoutedVLAPolicy.from_checkpoint(path, tmp_path / "r.pt", mode="cache")
+    assert torch.equal(back.model.hash_scale, torch.full((32,), 2.0))  # the router's wins
 
 
 def test_baseline_methods_run_and_decide_their_own_axis():

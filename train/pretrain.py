@@ -19,7 +19,7 @@ import torch
 from ac2vla_rl.bc import BCDataset, BCOptions, train_bc
 from ac2vla_rl.cli import parse_options
 from ac2vla_rl.models import VLAConfig
-from ac2vla_rl.policy import DenseVLAPolicy
+from ac2vla_rl.policy import DenseVLAPolicy, add_vision_pool_stats
 
 
 @dataclass
@@ -83,6 +83,10 @@ class PretrainArgs:
         },
     )
     warmup_steps: int = field(default=200, metadata={"help": "linear learning-rate warm-up steps"})
+    hash_frames: int = field(
+        default=2000,
+        metadata={"help": "frames sampled to calibrate the cache hash (vision_pool_stats)"},
+    )
     model: str = field(
         default="{}", metadata={"help": "VLAConfig overrides as JSON, e.g. '{\"n_layers\": 6}'"}
     )
@@ -129,6 +133,11 @@ def main(argv: list[str] | None = None) -> None:
     DenseVLAPolicy(result.model).save_checkpoint(
         args.out, metadata={"trained_steps": result.step, "bc_options": options.to_dict()}
     )
+    # the cache hash's calibration: pooled vision statistics over a seeded sample of frames
+    gen = torch.Generator().manual_seed(args.seed)
+    n = min(args.hash_frames, len(data))
+    sample = data.get(torch.randperm(len(data), generator=gen)[:n])["pixels"]
+    add_vision_pool_stats(args.out, sample)
     print(json.dumps({"out": args.out, "step": result.step, "last": result.history[-1:]}))
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "splitmix64",
     "vision_hash",
     "vision_pool",
+    "vision_pool_stats",
 ]
 
 #: hashes are non-negative int64 (63 bits)
@@ -63,6 +64,21 @@ def delta_proxy(action_delta: torch.Tensor) -> torch.Tensor:
 def vision_pool(tokens: torch.Tensor) -> torch.Tensor:
     """Eq. vision_pool: ``v_bar = MeanPool(V)``, ``[B, N, d] -> [B, d]``."""
     return tokens.mean(dim=-2)
+
+
+@torch.no_grad()
+def vision_pool_stats(
+    encode_vision, pixels: torch.Tensor, batch_size: int = 256
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and standard deviation ``[d]`` of ``v_bar`` over ``pixels`` ``[N, 3, H, W]``: the
+    hash's calibration (``encode_vision``: e.g. ``DenseVLA.encode_vision``)."""
+    v = torch.cat(
+        [
+            vision_pool(encode_vision(pixels[i : i + batch_size]))
+            for i in range(0, pixels.shape[0], batch_size)
+        ]
+    )
+    return v.mean(0), v.std(0)
 
 
 def hash_projection(dim: int, bits: int, seed: int = 0) -> torch.Tensor:
@@ -89,16 +105,21 @@ def _signed(c: int) -> int:
 
 
 def vision_hash(
-    v_bar: torch.Tensor, projection: torch.Tensor, center: torch.Tensor | None = None
+    v_bar: torch.Tensor,
+    projection: torch.Tensor,
+    center: torch.Tensor | None = None,
+    scale: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``Hash(v_bar)``: normalise, project, quantise to sign bits, hash; int64 ``[B]``.
 
     Args:
         v_bar: pooled vision features ``[B, d]``.
         projection: ``[d, bits]`` from :func:`hash_projection`.
-        center: subtracted before normalising (e.g. the features' mean over typical scenes, so
-            the bits encode how a scene differs from the usual one); None: the feature mean of
-            each vector.
+        center: subtracted before normalising: the features' mean over typical scenes, so
+            the bits encode how a scene differs from the usual one (None: each vector's own
+            feature mean, which leaves the static scene content in and hashes coarsely).
+        scale: per-feature spread over typical scenes; features are divided by it (whitening,
+            so every direction of variation counts alike). None: no scaling.
 
     Nearby features give the same bits unless a projection lands within the noise of zero, so
     tiny feature noise rarely changes the hash while different scenes do (rates measured in
@@ -106,6 +127,8 @@ def vision_hash(
     """
     x = v_bar.float()
     x = x - (x.mean(-1, keepdim=True) if center is None else center.to(x))
+    if scale is not None:
+        x = x / scale.to(x)
     x = F.normalize(x, dim=-1)
     bits = (x @ projection.to(x)) > 0
     weights = 1 << torch.arange(bits.shape[-1], device=bits.device, dtype=torch.int64)
@@ -121,6 +144,7 @@ def cache_key(
     num_bins: int = 8,
     max_norm: float = 1.0,
     center: torch.Tensor | None = None,
+    scale: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. cache_key: ``k_t = (Quant(||Delta a_t||), Hash(v_bar))``, int64 ``[B, 2]``.
 
@@ -128,7 +152,8 @@ def cache_key(
     :func:`~ac2vla_rl.transforms.quantize_delta_norm` into ``num_bins`` bins up to ``max_norm``.
     """
     q = quantize_delta_norm(delta_norm.reshape(-1), num_bins=num_bins, max_norm=max_norm)
-    return torch.stack((q.to(torch.int64), vision_hash(v_bar, projection, center)), dim=-1)
+    h = vision_hash(v_bar, projection, center, scale)
+    return torch.stack((q.to(torch.int64), h), dim=-1)
 
 
 def cache_lookup(

@@ -60,6 +60,7 @@ from ac2vla_rl.models.cache import (
     delta_proxy,
     hash_projection,
     vision_pool,
+    vision_pool_stats,
 )
 from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale, topk_mask
 from ac2vla_rl.models.flops import head_flops, other_flops, vision_flops
@@ -239,7 +240,7 @@ class RoutedVLA(nn.Module):
         cache_slots: int = 4,
         fastv_layer: int = 2,
         static_drop: Sequence[int] | None = None,
-        similarity_bits: int = 6,
+        similarity_bits: int = 8,
         router_config: RouterConfig | None = None,
     ):
         super().__init__()
@@ -281,10 +282,13 @@ class RoutedVLA(nn.Module):
         self.router_config = rc
         bits = similarity_bits if method == "visual-similarity-cache" else rc.hash_bits
         self.register_buffer("hash_proj", hash_projection(cfg.d_model, bits, rc.hash_seed))
-        # centre of the hash: the mean of the vision position embeddings (constant part of V)
+        # the hash's normalisation; set from typical scenes by calibrate_hash (until then: the
+        # mean of the position embeddings and the patch bias, the constant part of v_bar)
         with torch.no_grad():
             center = teacher.vision.position_embeddings().mean(0) + teacher.vision.patch.bias
         self.register_buffer("hash_center", center.detach().clone())
+        self.register_buffer("hash_scale", torch.ones(cfg.d_model))
+        self.hash_calibrated = False
         if static_drop is None:
             n = num_layers_skipped if num_layers_skipped is not None else L // 3
             static_drop = list(range(L - 1 - n, L - 1))
@@ -299,6 +303,28 @@ class RoutedVLA(nn.Module):
     def config(self):
         """The teacher's :class:`VLAConfig`."""
         return self.teacher.config
+
+    @torch.no_grad()
+    def calibrate_hash(
+        self,
+        pixels: torch.Tensor | None = None,
+        *,
+        mean: torch.Tensor | None = None,
+        std: torch.Tensor | None = None,
+    ) -> None:
+        """Set the vision hash's centre and per-feature scale from typical scenes: the mean and
+        standard deviation of ``v_bar`` over ``pixels`` (or given directly as ``mean``/``std``).
+        Without it the static scene content dominates ``v_bar`` and different scenes share a
+        hash."""
+        if pixels is not None:
+            mean, std = vision_pool_stats(
+                self.teacher.encode_vision, pixels.to(self.hash_center.device)
+            )
+        if mean is None or std is None:
+            raise ValueError("calibrate_hash needs pixels, or both mean and std")
+        self.hash_center.copy_(torch.as_tensor(mean).reshape(-1))
+        self.hash_scale.copy_(torch.as_tensor(std).reshape(-1).clamp_min(1e-6))
+        self.hash_calibrated = True
 
     # -- gates ----------------------------------------------------------------------------
     def _key_and_cue(self, V, action_delta, cache: CacheState | None, use_cache: bool):
@@ -319,6 +345,7 @@ class RoutedVLA(nn.Module):
             num_bins=rc.delta_bins,
             max_norm=rc.delta_max_norm,
             center=self.hash_center,
+            scale=self.hash_scale,
         )
         hit, z_hit, slot = (None, None, None)
         if cache is not None:

@@ -83,8 +83,9 @@ class RouterConfig:
     #: upper edge of the last regular bin of ||Delta a|| (the demos' 99th percentile is ~2,
     #: their median ~0.1)
     delta_max_norm: float = 1.0
-    #: sign bits of the vision hash
-    hash_bits: int = 12
+    #: sign bits of the vision hash (16: on demo frames, 39% of consecutive frames and 10% of
+    #: frames 20 steps apart share a hash; 96% survive 1e-3 feature noise)
+    hash_bits: int = 16
     #: seed of the hash's fixed random projection
     hash_seed: int = 0
     #: use the action-context inputs (a(t-1), step, cache cue); False is the visual-only router

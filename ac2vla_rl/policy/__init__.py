@@ -28,6 +28,7 @@ from ac2vla_rl.policy.routed import (
     ROUTER_FORMAT,
     ROUTER_VERSION,
     RoutedVLAPolicy,
+    add_vision_pool_stats,
     config_fingerprint,
     load_router,
 )
@@ -43,6 +44,7 @@ __all__ = [
     "ROUTE_KEYS",
     "DenseVLAPolicy",
     "RoutedVLAPolicy",
+    "add_vision_pool_stats",
     "config_fingerprint",
     "load_dense_vla",
     "load_router",

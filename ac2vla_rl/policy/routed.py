@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -52,6 +53,7 @@ __all__ = [
     "ROUTER_FORMAT",
     "ROUTER_VERSION",
     "RoutedVLAPolicy",
+    "add_vision_pool_stats",
     "config_fingerprint",
     "load_router",
 ]
@@ -90,7 +92,24 @@ def load_router(
         router.load_state_dict(data["state_dict"])
     except RuntimeError as err:
         raise ValueError(f"{str(path)!r}: router weights do not fit its config: {err}") from err
-    return router, dict(data.get("metadata", {}))
+    return router, dict(data.get("metadata", {}))  # "hash": the vision hash's calibration
+
+
+def add_vision_pool_stats(
+    path: str | os.PathLike, pixels: torch.Tensor, *, batch_size: int = 256
+) -> dict[str, torch.Tensor]:
+    """Store the mean/std of ``v_bar`` over ``pixels`` (typical frames, e.g. a sample of the
+    demos) in a dense checkpoint's metadata as ``vision_pool_stats``, atomically. Routed
+    policies built from that checkpoint calibrate their cache hash with it."""
+    from ac2vla_rl.models.cache import vision_pool_stats
+
+    data = read_checkpoint(path, "ac2vla_rl.dense_vla", 1)
+    model = load_dense_vla(path)
+    mean, std = vision_pool_stats(model.encode_vision, pixels, batch_size)
+    stats = {"mean": mean, "std": std, "frames": int(pixels.shape[0])}
+    data["metadata"] = {**dict(data.get("metadata", {})), "vision_pool_stats": stats}
+    atomic_save(data, path)
+    return stats
 
 
 class RoutedVLAPolicy(TensorDictModuleBase):
@@ -210,12 +229,26 @@ class RoutedVLAPolicy(TensorDictModuleBase):
             True
         """
         teacher = load_dense_vla(teacher_path)
-        router = None
+        router, hash_stats = None, None
         if router_path is not None:
-            router, _ = load_router(router_path, teacher.config)
+            router, meta = load_router(router_path, teacher.config)
+            hash_stats = meta.get("hash")
             if not router.config.action_context and kwargs.get("method", "ac2") == "ac2":
                 kwargs["method"] = "visual-only"
-        return cls(teacher, router, mode=mode, device=device, **kwargs)
+        policy = cls(teacher, router, mode=mode, device=device, **kwargs)
+        if hash_stats is None:
+            meta = torch.load(teacher_path, map_location="cpu", weights_only=True)["metadata"]
+            hash_stats = meta.get("vision_pool_stats")
+        if hash_stats is not None:
+            policy.model.calibrate_hash(mean=hash_stats["mean"], std=hash_stats["std"])
+        elif "cache" in policy.model.axes:
+            warnings.warn(
+                f"{str(teacher_path)!r} has no vision_pool_stats: the cache key's vision hash "
+                "is uncalibrated and hashes different scenes alike; call "
+                "policy.model.calibrate_hash(pixels) with typical frames",
+                stacklevel=2,
+            )
+        return policy
 
     def save_router(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> None:
         """Write the router checkpoint atomically (config, weights, teacher fingerprint)."""
@@ -229,7 +262,13 @@ class RoutedVLAPolicy(TensorDictModuleBase):
                 "config": router.config.to_dict(),
                 "state_dict": {k: v.detach().cpu() for k, v in router.state_dict().items()},
                 "teacher": config_fingerprint(self.config),
-                "metadata": dict(metadata or {}),
+                "metadata": {
+                    **dict(metadata or {}),
+                    "hash": {
+                        "mean": self.model.hash_center.detach().cpu().clone(),
+                        "std": self.model.hash_scale.detach().cpu().clone(),
+                    },
+                },
             },
             path,
         )
