@@ -115,8 +115,24 @@ TIMELINES = ("step", "episode", "episode_step")
 
 _ACTION_NAMES7 = ("x", "y", "z", "rx", "ry", "rz", "gripper")
 _METHOD_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
-_HEAT_ALPHA = 128
+_HEAT_ALPHA = 110
 _PRUNED_RGBA = (0, 0, 0, 180)
+_METHOD_PALETTE = (
+    (200, 200, 200),
+    (255, 140, 0),
+    (60, 200, 90),
+    (80, 140, 255),
+    (220, 90, 220),
+    (80, 210, 210),
+)
+_COLORS = {
+    "p_cache": (255, 160, 0),
+    "cache_request": (80, 140, 255),
+    "cache_hit": (60, 200, 90),
+    "token_mask": (220, 90, 220),
+    "layer_mask": (80, 210, 210),
+    "flops": (240, 240, 240),
+}
 
 # the td keys each part of a step reads
 _KEYS: dict[str, Any] = {
@@ -219,11 +235,11 @@ def token_overlay(values: np.ndarray | torch.Tensor, height: int, width: int) ->
         >>> import numpy as np
         >>> from ac2vla_rl.viz import token_overlay
         >>> heat = token_overlay(np.linspace(0, 1, 100), 84, 84)
-        >>> heat.shape, heat[0, 0, 3], heat[2, 2, 3]
-        ((84, 84, 4), np.uint8(0), np.uint8(128))
+        >>> heat.shape, int(heat[0, 0, 3]), int(heat[2, 2, 3])  # crop border clear
+        ((84, 84, 4), 0, 110)
         >>> mask = token_overlay(np.arange(100) % 2 == 0, 84, 84)
-        >>> mask[2, 2, 3], mask[2, 10, 3]  # token 0 kept, token 1 pruned
-        (np.uint8(0), np.uint8(180))
+        >>> int(mask[2, 2, 3]), int(mask[2, 10, 3])  # token 0 kept, token 1 pruned
+        (0, 180)
     """
     if isinstance(values, torch.Tensor):
         values = _to_numpy(values)
@@ -305,21 +321,72 @@ def _method_layout(method: str | None) -> rrb.Container:
     return rrb.Vertical(top, bottom, row_shares=[3, 1], name=method or "rollout")
 
 
-def make_blueprint(methods: Sequence[str | None] = (None,)) -> rrb.Blueprint:
+def _compare_layout(methods: Sequence[str]) -> rrb.Container:
+    """One tab comparing methods: their kept tokens, and FLOPs, tokens, layers, cache hits."""
+    colors = {m: _METHOD_PALETTE[i % len(_METHOD_PALETTE)] for i, m in enumerate(methods)}
+
+    def series(path: str, name: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(
+            origin="/",
+            contents=[f"/{m}/{path}" for m in methods],
+            name=name,
+            overrides={
+                f"/{m}/{path}": rr.SeriesLines(names=[m], colors=[colors[m]]) for m in methods
+            },
+        )
+
+    cameras = rrb.Vertical(
+        *[
+            rrb.Spatial2DView(
+                origin=f"/{m}/camera",
+                contents=[f"/{m}/camera/image", f"/{m}/camera/token_mask"],
+                name=f"{m} · kept tokens",
+            )
+            for m in methods
+        ]
+    )
+    plots = rrb.Grid(
+        series("route/flops", "GFLOP per step"),
+        series("route/tokens_kept", "tokens kept"),
+        series("route/layers_run", "layers run"),
+        series("route/cache_hit", "cache hits"),
+    )
+    return rrb.Horizontal(cameras, plots, column_shares=[1, 2], name="compare")
+
+
+def make_blueprint(
+    methods: Sequence[str | None] = (None,), *, active: str | None = None
+) -> rrb.Blueprint:
     """The viewer layout: camera with token maps | layer gates | cache, then action and episodes.
 
-    One tab per method when several are given (their entity paths prefixed by the method).
+    With several methods (their entity paths prefixed by the method): a ``compare`` tab (each
+    method's kept tokens; FLOPs, kept tokens, executed layers and cache hits of all methods in
+    one plot each) and one tab per method; ``active`` names the tab shown first (default
+    ``compare``).
 
     Examples:
         >>> from ac2vla_rl.viz import make_blueprint
-        >>> bp = make_blueprint(["dense", "routed"])
+        >>> bp = make_blueprint(["dense", "routed"], active="routed")
     """
     methods = list(methods) or [None]
-    layouts = [_method_layout(m) for m in methods]
-    body = layouts[0] if len(layouts) == 1 else rrb.Tabs(*layouts)
+    for m in methods:
+        _check_method(m)
+    if len(methods) == 1:
+        body = _method_layout(methods[0])
+    else:
+        if any(m is None or m == "" for m in methods):
+            raise ValueError(f"several methods need a name each, got {methods}")
+        names = ["compare", *methods]
+        if active is not None and active not in names:
+            raise ValueError(f"active tab {active!r} is none of {names}")
+        body = rrb.Tabs(
+            _compare_layout(methods),
+            *[_method_layout(m) for m in methods],
+            active_tab=names.index(active or "compare"),
+        )
     return rrb.Blueprint(
         body,
-        rrb.TimePanel(timeline="step"),
+        rrb.TimePanel(timeline="step", state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
@@ -444,10 +511,16 @@ class RerunLogger:
         self.episode = -1
         self.episode_step = 0
         self._open = False
+        self._pending_start: tuple[Any, Any, Any] | None = None
         self._last_action: np.ndarray | None = None
         self._styled: set[str] = set()
         self._warned = False
         self._closed = False
+
+    @property
+    def in_episode(self) -> bool:
+        """Whether an episode is open (started and not yet ended)."""
+        return self._open
 
     # -- episodes ------------------------------------------------------------------------
     def new_episode(
@@ -511,7 +584,7 @@ class RerunLogger:
         """End the open episode and log its length (and success, when known) as text."""
         if not self._open:
             return
-        if getattr(self, "_pending_start", None) is not None:
+        if self._pending_start is not None:
             self._log_start()
         self._open = False
         outcome = "" if success is None else (": success" if success else ": failure")
@@ -559,10 +632,12 @@ class RerunLogger:
             raise ValueError("a logged step needs 'action' (the policy's output) in its tensordict")
         if not self._open or is_start:
             self.new_episode()
-        if getattr(self, "_pending_start", None) is not None:
+        if self._pending_start is not None:
             task_id = int(arrays["task_id"][i].reshape(-1)[0]) if "task_id" in arrays else None
             self._log_start(task_id)
-        missing = [n for n in ("pixels", "tokens", "token_mask", "layers", "p_cache") if n not in arrays]
+        missing = [
+            n for n in ("pixels", "tokens", "token_mask", "layers", "p_cache") if n not in arrays
+        ]
         if missing and not self._warned:
             self._warned = True
             warnings.warn(
@@ -601,27 +676,30 @@ class RerunLogger:
             self._style("gates/layers", rr.SeriesLines(names=[f"L{k}" for k in range(len(layers))]))
             rec.log(pre + "gates/layers", rr.Scalars(layers))
             rec.log(pre + "gates/layers_bar", rr.BarChart(layers))
-        for name, path in (("p_cache", "gates/cache"),):
-            if name in arrays:
-                self._style(path, rr.SeriesLines(names=["p_cache"]))
-                rec.log(pre + path, rr.Scalars(arrays[name][i].reshape(-1)[:1].astype(np.float64)))
+        if "p_cache" in arrays:
+            self._style(
+                "gates/cache", rr.SeriesLines(names=["p_cache"], colors=[_COLORS["p_cache"]])
+            )
+            p_cache = arrays["p_cache"][i].reshape(-1)[:1].astype(np.float64)
+            rec.log(pre + "gates/cache", rr.Scalars(p_cache))
         for name, path, label in (
             ("cache_request", "route/cache_request", "cache request"),
             ("cache_hit", "route/cache_hit", "cache hit"),
-        ):
-            if name in arrays:
-                self._style(path, rr.SeriesLines(names=[label], interpolation_mode="StepAfter"))
-                rec.log(pre + path, rr.Scalars(arrays[name][i].reshape(-1)[:1].astype(np.float64)))
-        for name, path, label in (
             ("token_mask", "route/tokens_kept", "tokens kept"),
             ("layer_mask", "route/layers_run", "layers run"),
         ):
             if name in arrays:
-                count = float(arrays[name][i].astype(bool).sum())
-                self._style(path, rr.SeriesLines(names=[label], interpolation_mode="StepAfter"))
-                rec.log(pre + path, rr.Scalars([count]))
+                value = arrays[name][i].astype(bool)
+                value = value.sum() if name.endswith("mask") else value.reshape(-1)[0]
+                self._style(
+                    path,
+                    rr.SeriesLines(
+                        names=[label], colors=[_COLORS[name]], interpolation_mode="StepAfter"
+                    ),
+                )
+                rec.log(pre + path, rr.Scalars([float(value)]))
         if "flops" in arrays:
-            self._style("route/flops", rr.SeriesLines(names=["GFLOP"]))
+            self._style("route/flops", rr.SeriesLines(names=["GFLOP"], colors=[_COLORS["flops"]]))
             gflop = arrays["flops"][i].reshape(-1)[:1].astype(np.float64) / 1e9
             rec.log(pre + "route/flops", rr.Scalars(gflop))
         action = arrays["action"][i].reshape(-1).astype(np.float64)
