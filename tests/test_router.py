@@ -28,6 +28,7 @@ from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, 
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.transforms import ActionContextTransform
 
+CACHE = ("z", "key", "valid", "age", "hits", "requests")
 TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
 
 
@@ -232,6 +233,11 @@ def test_dense_mode_needs_no_action_context_and_writes_dense_gates():
         RoutedVLAPolicy(teacher, mode="tokens")(obs(2).exclude("prev_action"))
     with pytest.raises(KeyError, match="CognitionCacheTransform"):
         RoutedVLAPolicy(teacher, mode="cache")(obs(2))
+    never = RoutedVLAPolicy(teacher, method="visual-similarity-cache", tau_cache=1.0)
+    td = obs(2)
+    for name, value in zip(CACHE, CacheState.empty(2, 4, 32), strict=True):
+        td["cache", name] = value
+    assert not never(td)["route", "cache_request"].any()  # tau_cache = 1.0 disables reuse
     with pytest.raises(ValueError, match="unknown mode"):
         RoutedVLAPolicy(teacher, mode="fast")
     with pytest.raises(ValueError, match="unknown method"):

@@ -212,7 +212,7 @@ class RoutedVLA(nn.Module):
         method: one of :data:`METHODS`.
         axes: ``"routed"`` (all), ``"dense"`` (none), an axis or ``"a+b"`` (:func:`parse_axes`).
         keep_ratio: vision tokens kept (ratio in ``(0, 1]`` or a count) when pruning.
-        tau_cache: reuse request threshold (``p_cache >= tau_cache``; 1.0 practically disables).
+        tau_cache: reuse request threshold (``p_cache >= tau_cache``; 1.0 disables reuse).
         layer_threshold: ``BinGate`` threshold.
         max_layers_skipped: cap on layers skipped per step (None: no cap).
         num_layers_skipped: force exactly this many skipped (the least probable; a budget for an
@@ -504,7 +504,7 @@ class RoutedVLA(nn.Module):
             p_cache = torch.ones(b, 1, device=dev)
 
         request = torch.zeros(b, dtype=torch.bool, device=dev)
-        if use_cache:
+        if use_cache and self.tau_cache < 1.0:  # DESIGN.md: tau_cache = 1.0 disables reuse
             request = p_cache.reshape(-1) >= self.tau_cache
             hit = hit & request
         else:

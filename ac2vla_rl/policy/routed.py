@@ -128,7 +128,7 @@ class RoutedVLAPolicy(TensorDictModuleBase):
             ``"visual-similarity-cache"`` or ``"static-layer-drop"``
             (:data:`~ac2vla_rl.models.routed.METHODS`).
         keep_ratio: vision tokens kept (0.4: the paper's max pruning 0.6).
-        tau_cache: reuse request threshold (0.2; 1.0 disables requests unless p_cache is 1).
+        tau_cache: reuse request threshold (0.2; 1.0 disables reuse).
         max_layers_skipped: cap on skipped layers per step (None: no cap).
         num_layers_skipped: force exactly this many skipped (budget for an untrained router).
         layer_threshold: ``BinGate`` threshold.
