@@ -25,6 +25,7 @@ from ac2vla_rl.viz import (
     log_rollout,
     make_blueprint,
     open_recording,
+    token_colors,
     token_geometry,
     token_overlay,
 )
@@ -55,6 +56,18 @@ def read_recording(path: Path) -> dict[str, dict[str, list]]:
             for name, value in row.items():
                 out[entity][name].append(value)
     return defaultdict(lambda: defaultdict(list), out)
+
+
+def read_static(path: Path) -> dict[str, dict[str, list]]:
+    """entity path -> column -> values of the static chunks (styling, transforms)."""
+    out: dict[str, dict[str, list]] = defaultdict(dict)
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            batch = chunk.to_record_batch()
+            for name in batch.schema.names:
+                if not name.startswith("rerun."):
+                    out[chunk.entity_path.lstrip("/")][name] = batch.column(name).to_pylist()[-1]
+    return out
 
 
 def rerun_cli(*args: str) -> subprocess.CompletedProcess:
@@ -144,12 +157,33 @@ def test_recorded_values_equal_the_rollout(tmp_path):
     image = np.array(data["camera/image"]["Image:buffer"][row][0], np.uint8).reshape(32, 32, 3)
     expected = td["pixels"][t].permute(1, 2, 0).numpy()[::-1]
     np.testing.assert_array_equal(image, expected)
+    # token maps: grid x grid RGBA (4 x 4 here), flipped with the image, placed by a transform
     heat = np.array(data["camera/token_scores"]["Image:buffer"][row][0], np.uint8)
-    expected = token_overlay(td["gates", "tokens"][t], 32, 32)[::-1]
-    np.testing.assert_array_equal(heat.reshape(32, 32, 4), expected)
+    expected = token_colors(td["gates", "tokens"][t])[::-1]
+    np.testing.assert_array_equal(heat.reshape(4, 4, 4), expected)
     mask = np.array(data["camera/token_mask"]["Image:buffer"][row][0], np.uint8)
-    expected = token_overlay(td["route", "token_mask"][t], 32, 32)[::-1]
-    np.testing.assert_array_equal(mask.reshape(32, 32, 4), expected)
+    expected = token_colors(td["route", "token_mask"][t])[::-1]
+    np.testing.assert_array_equal(mask.reshape(4, 4, 4), expected)
+    placement = read_static(out)
+    for path in ("camera/token_scores", "camera/token_mask"):
+        assert placement[path]["Transform3D:translation"] == [[0.0, 0.0, 0.0]]  # 32 = 4 x 8
+        assert placement[path]["Transform3D:scale"] == [[8.0, 8.0, 1.0]]
+
+
+def test_token_maps_are_placed_on_the_centrally_cropped_patch_grid(tmp_path):
+    """84 px, 100 tokens: 8 px patches start 2 px in; flipped images move the offset."""
+    td = synthetic_rollout(steps=1, n_tokens=100)
+    td["pixels"] = torch.zeros(1, 3, 84, 84, dtype=torch.uint8)
+    for flip in (False, True):
+        out = tmp_path / f"flip{flip}.rrd"
+        log_rollout(td, out, flip_images=flip)
+        placement = read_static(out)["camera/token_scores"]
+        assert placement["Transform3D:translation"] == [[2.0, 2.0, 0.0]]
+        assert placement["Transform3D:scale"] == [[8.0, 8.0, 1.0]]
+    td["pixels"] = torch.zeros(1, 3, 85, 85, dtype=torch.uint8)  # remainder 5: 2 above, 3 below
+    out = tmp_path / "odd.rrd"
+    log_rollout(td, out, flip_images=True)
+    assert read_static(out)["camera/token_scores"]["Transform3D:translation"] == [[2.0, 3.0, 0.0]]
 
 
 def test_token_overlay_puts_each_token_on_its_patch_of_the_centrally_cropped_grid():

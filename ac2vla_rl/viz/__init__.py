@@ -21,6 +21,7 @@ from ac2vla_rl.viz.rerun import (
     log_rollout,
     make_blueprint,
     open_recording,
+    token_colors,
     token_geometry,
     token_overlay,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "log_rollout",
     "make_blueprint",
     "open_recording",
+    "token_colors",
     "token_geometry",
     "token_overlay",
 ]

@@ -15,8 +15,10 @@ Entity paths (under ``<method>/`` when a ``method`` is given, e.g. ``dense/camer
 =========================  ==================================================================
 ``camera/image``           ``pixels`` (uint8 RGB, as the policy saw it)
 ``camera/token_scores``    ``("gates", "tokens")`` [N_v] keep scores, a heatmap over the image at
-                           patch resolution (RGBA overlay, viridis, half transparent)
-``camera/token_mask``      ``("route", "token_mask")`` [N_v]: pruned patches darkened (RGBA)
+                           patch resolution: a grid x grid RGBA image (viridis, half transparent,
+                           :func:`token_colors`) that a static ``Transform3D`` (scale: the patch
+                           size, translation: the crop offsets) lays over ``camera/image``
+``camera/token_mask``      ``("route", "token_mask")`` [N_v]: pruned patches darkened (likewise)
 ``gates/layers``           ``("gates", "layers")`` [L], one series per layer (``L0`` ... ``L{L-1}``)
 ``gates/layers_bar``       the same step's layer gates as a bar chart
 ``gates/cache``            ``("gates", "cache")`` p_cache
@@ -87,6 +89,7 @@ __all__ = [
     "log_rollout",
     "make_blueprint",
     "open_recording",
+    "token_colors",
     "token_geometry",
     "token_overlay",
 ]
@@ -94,8 +97,8 @@ __all__ = [
 #: entity paths and what they hold (relative to the method prefix, when there is one)
 ENTITY_PATHS: dict[str, str] = {
     "camera/image": "pixels, uint8 RGB",
-    "camera/token_scores": "('gates', 'tokens') keep scores as a heatmap over the image",
-    "camera/token_mask": "('route', 'token_mask'): pruned patches darkened",
+    "camera/token_scores": "('gates', 'tokens') keep scores: a patch-resolution heatmap",
+    "camera/token_mask": "('route', 'token_mask'): pruned patches darkened (patch resolution)",
     "gates/layers": "('gates', 'layers'), one series per layer",
     "gates/layers_bar": "this step's layer gates as a bar chart",
     "gates/cache": "('gates', 'cache') p_cache",
@@ -152,6 +155,20 @@ _KEYS: dict[str, Any] = {
     "done": ("next", "done"),
     "success": ("next", "success"),
 }
+# the per-step values a row keeps (flattened), and the keys whose absence is warned about
+_ROW_KEYS = (
+    "tokens",
+    "token_mask",
+    "layers",
+    "layer_mask",
+    "p_cache",
+    "cache_request",
+    "cache_hit",
+    "flops",
+    "action",
+    "prev_action",
+)
+_VISUAL_KEYS = ("pixels", "tokens", "token_mask", "layers", "p_cache")
 
 
 def _viridis_lut() -> np.ndarray:
@@ -179,7 +196,6 @@ def _viridis_lut() -> np.ndarray:
 
 
 _LUT = _viridis_lut()
-_GEOMETRY_CACHE: dict[tuple[int, int, int], np.ndarray] = {}
 
 
 def token_geometry(n_tokens: int, height: int, width: int) -> tuple[int, int, int, int]:
@@ -211,25 +227,45 @@ def token_geometry(n_tokens: int, height: int, width: int) -> tuple[int, int, in
     return grid, patch, (height - used) // 2, (width - used) // 2
 
 
-def _token_index_map(n_tokens: int, height: int, width: int) -> np.ndarray:
-    """[H, W] int: the token index of each pixel, ``n_tokens`` outside the cropped grid."""
-    key = (n_tokens, height, width)
-    if key not in _GEOMETRY_CACHE:
-        grid, patch, top, left = token_geometry(n_tokens, height, width)
-        index = np.full((height, width), n_tokens, dtype=np.int64)
-        cells = np.arange(n_tokens).reshape(grid, grid)
-        block = np.repeat(np.repeat(cells, patch, axis=0), patch, axis=1)
-        index[top : top + grid * patch, left : left + grid * patch] = block
-        _GEOMETRY_CACHE[key] = index
-    return _GEOMETRY_CACHE[key]
+def token_colors(values: np.ndarray | torch.Tensor) -> np.ndarray:
+    """RGBA colours [..., grid, grid, 4] uint8 of per-token values [..., N_v] (one pixel a token).
+
+    Float ``values`` (keep scores, clipped to [0, 1]) give a half-transparent viridis heatmap;
+    bool ``values`` (the kept-token mask) darken the pruned tokens and leave kept ones clear.
+    This is what ``camera/token_scores`` and ``camera/token_mask`` hold; the viewer places
+    the grid over the image with a static transform (scale: the patch size, translation: the
+    crop offsets of :func:`token_geometry`).
+
+    Examples:
+        >>> import numpy as np
+        >>> from ac2vla_rl.viz import token_colors
+        >>> heat = token_colors(np.linspace(0, 1, 100))
+        >>> heat.shape, int(heat[0, 0, 3])
+        ((10, 10, 4), 110)
+        >>> mask = token_colors(np.arange(100) % 2 == 0)
+        >>> int(mask[0, 0, 3]), int(mask[0, 1, 3])  # token 0 kept, token 1 pruned
+        (0, 180)
+    """
+    if isinstance(values, torch.Tensor):
+        values = _to_numpy(values)
+    values = np.asarray(values)
+    n = values.shape[-1]
+    grid = math.isqrt(int(n))
+    if n < 1 or grid * grid != n:
+        token_geometry(n, n, n)  # raises the error that says what is accepted
+    if values.dtype == np.bool_:
+        colors = np.where(values[..., None], np.uint8(0), np.array(_PRUNED_RGBA, np.uint8))
+        colors = colors.astype(np.uint8)
+    else:
+        scaled = np.nan_to_num(values.astype(np.float64), nan=0.0).clip(0.0, 1.0) * 255.0
+        colors = _LUT[np.round(scaled).astype(np.int64)]
+    return colors.reshape(*values.shape[:-1], grid, grid, 4)
 
 
 def token_overlay(values: np.ndarray | torch.Tensor, height: int, width: int) -> np.ndarray:
-    """An RGBA overlay [H, W, 4] uint8 of per-token values at patch resolution.
-
-    Float ``values`` (keep scores, clipped to [0, 1]) become a half-transparent viridis heatmap;
-    bool ``values`` (the kept-token mask) darken the pruned patches and leave kept ones clear.
-    Pixels outside the cropped patch grid stay transparent.
+    """The token colours of :func:`token_colors` at image resolution: RGBA [H, W, 4] uint8,
+    each token filling its patch of the centrally cropped grid, transparent outside it (what
+    the viewer draws; e.g. for a PNG of the paper's Figure 3).
 
     Examples:
         >>> import numpy as np
@@ -244,14 +280,11 @@ def token_overlay(values: np.ndarray | torch.Tensor, height: int, width: int) ->
     if isinstance(values, torch.Tensor):
         values = _to_numpy(values)
     values = np.asarray(values).reshape(-1)
-    index = _token_index_map(values.shape[0], height, width)
-    colors = np.zeros((values.shape[0] + 1, 4), dtype=np.uint8)  # last row: outside the grid
-    if values.dtype == np.bool_:
-        colors[:-1][~values] = _PRUNED_RGBA
-    else:
-        scaled = np.nan_to_num(values.astype(np.float64), nan=0.0).clip(0.0, 1.0) * 255.0
-        colors[:-1] = _LUT[np.round(scaled).astype(np.int64)]
-    return colors[index]
+    grid, patch, top, left = token_geometry(values.shape[0], height, width)
+    cells = np.repeat(np.repeat(token_colors(values), patch, axis=0), patch, axis=1)
+    out = np.zeros((height, width, 4), dtype=np.uint8)
+    out[top : top + grid * patch, left : left + grid * patch] = cells
+    return out
 
 
 def _to_numpy(value: torch.Tensor) -> np.ndarray:
@@ -448,6 +481,10 @@ class RerunLogger:
     explicitly (to record its seed, or to align several methods' episodes on the ``step``
     timeline with ``start_step``).
 
+    Steps are buffered and sent column-wise (``rr.send_columns``, one call per entity) every
+    ``flush_every`` steps, at each episode's end and on :meth:`flush`/:meth:`close`: a viewer
+    sees the data at most ``flush_every - 1`` steps late, and logging stays cheap.
+
     Args:
         recording: a ``rr.RecordingStream`` (shared, e.g. by one logger per method; the caller
             closes it), or a path to an ``.rrd`` file, or ``None`` with ``spawn=True`` (the
@@ -457,8 +494,9 @@ class RerunLogger:
         method: entity-path prefix (``"dense"`` logs ``dense/camera/image``, ...); ``None``
             logs the paths as documented.
         spawn: open a viewer instead of a file (with ``recording=None``).
-        flip_images: flip ``pixels`` upside down (raw robosuite frames; ``RobosuiteEnv``'s are
-            already right side up).
+        flip_images: flip ``pixels`` (and the token maps) upside down: for raw robosuite frames
+            (``RobosuiteEnv``'s are already right side up).
+        flush_every: steps buffered before they are sent (>= 1).
 
     Keys read (missing gate/route keys are skipped, with one warning): ``pixels`` uint8
     ``[3, H, W]``, ``action``, ``prev_action``, ``task_id``, ``is_init``, ``("gates", ...)``,
@@ -488,9 +526,12 @@ class RerunLogger:
         method: str | None = None,
         spawn: bool = False,
         flip_images: bool = False,
+        flush_every: int = 16,
     ) -> None:
         self.prefix = _check_method(method)
         self.method = method or None
+        if not isinstance(flush_every, int) or flush_every < 1:
+            raise ValueError(f"flush_every must be an int >= 1, got {flush_every!r}")
         if isinstance(recording, rr.RecordingStream):
             if spawn:
                 raise ValueError("spawn=True opens a new recording: pass recording=None with it")
@@ -505,6 +546,7 @@ class RerunLogger:
             self.recording = open_recording(recording, spawn=spawn, methods=(method,))
             self._owns = True
         self.flip_images = bool(flip_images)
+        self.flush_every = flush_every
         #: the global ``step`` index the next logged step gets
         self.step = 0
         #: the current (or last) episode's index; -1 before the first one
@@ -513,7 +555,8 @@ class RerunLogger:
         self._open = False
         self._pending_start: tuple[Any, Any, Any] | None = None
         self._last_action: np.ndarray | None = None
-        self._styled: set[str] = set()
+        self._rows: list[dict[str, Any]] = []
+        self._styled: dict[str, Any] = {}
         self._warned = False
         self._closed = False
 
@@ -577,11 +620,17 @@ class RerunLogger:
             parts.append(f"method {self.method}")
         if note:
             parts.append(note)
-        self._set_time()
-        self.recording.log(self.prefix + "episode", rr.TextLog(" · ".join(parts), level="INFO"))
+        self._text(" · ".join(parts), self.step)
+
+    def _text(self, text: str, step: int, color: tuple[int, int, int] | None = None) -> None:
+        rec = self.recording
+        rec.set_time("step", sequence=step)
+        rec.set_time("episode", sequence=max(self.episode, 0))
+        rec.set_time("episode_step", sequence=max(step - (self.step - self.episode_step), 0))
+        rec.log(self.prefix + "episode", rr.TextLog(text, level="INFO", color=color))
 
     def end_episode(self, success: bool | None = None) -> None:
-        """End the open episode and log its length (and success, when known) as text."""
+        """End the open episode, log its length (and success, when known) as text and flush."""
         if not self._open:
             return
         if self._pending_start is not None:
@@ -589,15 +638,12 @@ class RerunLogger:
         self._open = False
         outcome = "" if success is None else (": success" if success else ": failure")
         color = None if success is None else ((40, 200, 80) if success else (230, 80, 60))
-        self.recording.set_time("step", sequence=max(self.step - 1, 0))
-        self.recording.log(
-            self.prefix + "episode",
-            rr.TextLog(
-                f"episode {self.episode} end after {self.episode_step} steps{outcome}",
-                level="INFO",
-                color=color,
-            ),
+        self._text(
+            f"episode {self.episode} end after {self.episode_step} steps{outcome}",
+            max(self.step - 1, 0),
+            color,
         )
+        self.flush()
 
     # -- steps ---------------------------------------------------------------------------
     def log_step(self, tensordict: TensorDictBase) -> None:
@@ -616,28 +662,16 @@ class RerunLogger:
                 arrays[name] = _to_numpy(value).reshape(1, *value.shape[tensordict.ndim :])
         self._log_row(arrays, 0)
 
-    def _set_time(self) -> None:
-        rec = self.recording
-        rec.set_time("step", sequence=self.step)
-        rec.set_time("episode", sequence=max(self.episode, 0))
-        rec.set_time("episode_step", sequence=self.episode_step)
-
-    def _style(self, path: str, archetype: Any) -> None:
-        if path not in self._styled:
-            self._styled.add(path)
-            self.recording.log(self.prefix + path, archetype, static=True)
-
-    def _log_row(self, arrays: dict[str, np.ndarray], i: int, is_start: bool = False) -> None:
+    def _log_row(self, arrays: dict[str, np.ndarray], i: int) -> None:
+        """Buffer step ``i`` of ``arrays`` (time-major numpy arrays, by :data:`_KEYS` name)."""
         if "action" not in arrays:
             raise ValueError("a logged step needs 'action' (the policy's output) in its tensordict")
-        if not self._open or is_start:
+        if not self._open:
             self.new_episode()
         if self._pending_start is not None:
             task_id = int(arrays["task_id"][i].reshape(-1)[0]) if "task_id" in arrays else None
             self._log_start(task_id)
-        missing = [
-            n for n in ("pixels", "tokens", "token_mask", "layers", "p_cache") if n not in arrays
-        ]
+        missing = [n for n in _VISUAL_KEYS if n not in arrays]
         if missing and not self._warned:
             self._warned = True
             warnings.warn(
@@ -645,81 +679,174 @@ class RerunLogger:
                 "those entity paths are skipped (a DenseVLAPolicy or RoutedVLAPolicy writes them)",
                 stacklevel=3,
             )
-        self._set_time()
-        rec, pre = self.recording, self.prefix
+        row: dict[str, Any] = {
+            "step": self.step,
+            "episode": self.episode,
+            "episode_step": self.episode_step,
+        }
         if "pixels" in arrays:
             image = arrays["pixels"][i]
-            if image.ndim != 3 or image.shape[0] not in (1, 3, 4) or image.dtype != np.uint8:
+            if image.ndim != 3 or image.shape[0] != 3 or image.dtype != np.uint8:
                 raise ValueError(
                     f"'pixels' must be uint8 [3, H, W] (channels first), got {image.dtype} "
                     f"{list(image.shape)}"
                 )
-            image = image.transpose(1, 2, 0)
+            row["pixels"] = image
+        for name in _ROW_KEYS:
+            if name in arrays:
+                row[name] = arrays[name][i].reshape(-1)
+        action = row["action"]
+        if "prev_action" not in row:
+            row["prev_action"] = (
+                self._last_action if self._last_action is not None else np.zeros_like(action)
+            )
+        self._last_action = action
+        self._rows.append(row)
+        self.step += 1
+        self.episode_step += 1
+        if "done" in arrays and bool(arrays["done"][i].any()):
+            success = bool(arrays["success"][i].any()) if "success" in arrays else None
+            self.end_episode(success)
+        elif len(self._rows) >= self.flush_every:
+            self.flush()
+
+    def _style(self, path: str, archetype: Any, key: Any = None) -> None:
+        """Log static styling (series names, transforms) once, again when ``key`` changes."""
+        if self._styled.get(path, ()) != key:
+            self._styled[path] = key
+            self.recording.log(self.prefix + path, archetype, static=True)
+
+    def flush(self) -> None:
+        """Send the buffered steps (``rr.send_columns``, one call per entity)."""
+        rows, self._rows = self._rows, []
+        if not rows:
+            return
+        rec, pre = self.recording, self.prefix
+
+        def send(path: str, name: str, make: Any) -> None:
+            sub = [r for r in rows if name in r]
+            if not sub:
+                return
+            indexes = [
+                rr.TimeColumn(t, sequence=np.array([r[t] for r in sub], dtype=np.int64))
+                for t in TIMELINES
+            ]
+            rec.send_columns(pre + path, indexes=indexes, columns=make(sub))
+
+        def scalars(name: str, scale: float = 1.0, count: bool = False) -> Any:
+            def make(sub: list[dict[str, Any]]) -> Any:
+                if count:
+                    values = np.array([[r[name].astype(bool).sum()] for r in sub], np.float64)
+                else:
+                    values = np.stack([r[name][:1] for r in sub]).astype(np.float64) * scale
+                return rr.Scalars.columns(scalars=values)
+
+            return make
+
+        def vectors(name: str) -> Any:
+            def make(sub: list[dict[str, Any]]) -> Any:
+                return rr.Scalars.columns(
+                    scalars=np.stack([r[name] for r in sub]).astype(np.float64)
+                )
+
+            return make
+
+        # -- camera: the image and the token maps (patch resolution, placed by a transform)
+        images = [r for r in rows if "pixels" in r]
+        if images:
+            pixels = np.stack([r["pixels"] for r in images]).transpose(0, 2, 3, 1)
             if self.flip_images:
-                image = image[::-1]
-            height, width = image.shape[:2]
-            rec.log(pre + "camera/image", rr.Image(np.ascontiguousarray(image)))
+                pixels = pixels[:, ::-1]
+            t, height, width, _ = pixels.shape
+
+            def make_image(sub: list[dict[str, Any]]) -> Any:
+                fmt = rr.components.ImageFormat(
+                    width=width, height=height, color_model="RGB", channel_datatype="U8"
+                )
+                return rr.Image.columns(buffer=pixels.reshape(t, -1), format=[fmt] * t)
+
+            send("camera/image", "pixels", make_image)
             for name, path, order in (
                 ("tokens", "camera/token_scores", 1.0),
                 ("token_mask", "camera/token_mask", 2.0),
             ):
-                if name in arrays:
-                    values = arrays[name][i].reshape(-1)
-                    if name == "token_mask":
-                        values = values.astype(bool)
-                    overlay = token_overlay(values, height, width)
-                    if self.flip_images:
-                        overlay = np.ascontiguousarray(overlay[::-1])
-                    rec.log(pre + path, rr.Image(overlay, draw_order=order))
-        if "layers" in arrays:
-            layers = arrays["layers"][i].reshape(-1).astype(np.float64)
-            self._style("gates/layers", rr.SeriesLines(names=[f"L{k}" for k in range(len(layers))]))
-            rec.log(pre + "gates/layers", rr.Scalars(layers))
-            rec.log(pre + "gates/layers_bar", rr.BarChart(layers))
-        if "p_cache" in arrays:
+                sub = [r for r in images if name in r]
+                if not sub:
+                    continue
+                values = np.stack([r[name] for r in sub])
+                if name == "token_mask":
+                    values = values.astype(bool)
+                grid, patch, top, left = token_geometry(values.shape[-1], height, width)
+                if self.flip_images:
+                    top = height - grid * patch - top
+                self._style(
+                    path,
+                    rr.Transform3D(translation=[left, top, 0.0], scale=[patch, patch, 1.0]),
+                    key=(grid, patch, top, left),
+                )
+                colors = token_colors(values)
+                if self.flip_images:
+                    colors = colors[:, ::-1]
+                colors = np.ascontiguousarray(colors).reshape(len(sub), -1)
+
+                def make_map(s: list[dict[str, Any]], colors=colors, grid=grid, order=order) -> Any:
+                    fmt = rr.components.ImageFormat(
+                        width=grid, height=grid, color_model="RGBA", channel_datatype="U8"
+                    )
+                    return rr.Image.columns(
+                        buffer=colors, format=[fmt] * len(s), draw_order=[order] * len(s)
+                    )
+
+                rows_with = [r for r in images if name in r]
+                indexes = [
+                    rr.TimeColumn(tl, sequence=np.array([r[tl] for r in rows_with], np.int64))
+                    for tl in TIMELINES
+                ]
+                rec.send_columns(pre + path, indexes=indexes, columns=make_map(rows_with))
+        # -- gates
+        layer_rows = [r for r in rows if "layers" in r]
+        if layer_rows:
+            n_layers = len(layer_rows[0]["layers"])
+            self._style(
+                "gates/layers",
+                rr.SeriesLines(names=[f"L{k}" for k in range(n_layers)]),
+                key=n_layers,
+            )
+            send("gates/layers", "layers", vectors("layers"))
+            for r in layer_rows:  # a bar chart per step (BarChart has no column form)
+                rec.set_time("step", sequence=r["step"])
+                rec.set_time("episode", sequence=r["episode"])
+                rec.set_time("episode_step", sequence=r["episode_step"])
+                rec.log(pre + "gates/layers_bar", rr.BarChart(r["layers"].astype(np.float64)))
+        if any("p_cache" in r for r in rows):
             self._style(
                 "gates/cache", rr.SeriesLines(names=["p_cache"], colors=[_COLORS["p_cache"]])
             )
-            p_cache = arrays["p_cache"][i].reshape(-1)[:1].astype(np.float64)
-            rec.log(pre + "gates/cache", rr.Scalars(p_cache))
+            send("gates/cache", "p_cache", scalars("p_cache"))
+        # -- route
         for name, path, label in (
             ("cache_request", "route/cache_request", "cache request"),
             ("cache_hit", "route/cache_hit", "cache hit"),
             ("token_mask", "route/tokens_kept", "tokens kept"),
             ("layer_mask", "route/layers_run", "layers run"),
         ):
-            if name in arrays:
-                value = arrays[name][i].astype(bool)
-                value = value.sum() if name.endswith("mask") else value.reshape(-1)[0]
+            if any(name in r for r in rows):
                 self._style(
                     path,
                     rr.SeriesLines(
                         names=[label], colors=[_COLORS[name]], interpolation_mode="StepAfter"
                     ),
                 )
-                rec.log(pre + path, rr.Scalars([float(value)]))
-        if "flops" in arrays:
+                send(path, name, scalars(name, count=name.endswith("mask")))
+        if any("flops" in r for r in rows):
             self._style("route/flops", rr.SeriesLines(names=["GFLOP"], colors=[_COLORS["flops"]]))
-            gflop = arrays["flops"][i].reshape(-1)[:1].astype(np.float64) / 1e9
-            rec.log(pre + "route/flops", rr.Scalars(gflop))
-        action = arrays["action"][i].reshape(-1).astype(np.float64)
-        if "prev_action" in arrays:
-            prev = arrays["prev_action"][i].reshape(-1).astype(np.float64)
-        elif self._last_action is not None:
-            prev = self._last_action
-        else:
-            prev = np.zeros_like(action)
-        names = list(_ACTION_NAMES7) if len(action) == 7 else [f"a{k}" for k in range(len(action))]
-        self._style("action", rr.SeriesLines(names=names))
-        self._style("prev_action", rr.SeriesLines(names=names))
-        rec.log(pre + "action", rr.Scalars(action))
-        rec.log(pre + "prev_action", rr.Scalars(prev))
-        self._last_action = action
-        self.step += 1
-        self.episode_step += 1
-        if "done" in arrays and bool(arrays["done"][i].any()):
-            success = bool(arrays["success"][i].any()) if "success" in arrays else None
-            self.end_episode(success)
+            send("route/flops", "flops", scalars("flops", scale=1e-9))
+        # -- actions
+        n_action = len(rows[0]["action"])
+        names = list(_ACTION_NAMES7) if n_action == 7 else [f"a{k}" for k in range(n_action)]
+        for path in ("action", "prev_action"):
+            self._style(path, rr.SeriesLines(names=names), key=n_action)
+            send(path, path, vectors(path))
 
     # -- closing -------------------------------------------------------------------------
     def close(self) -> None:
@@ -728,6 +855,7 @@ class RerunLogger:
             return
         if self._open:
             self.end_episode()
+        self.flush()
         if self._owns:
             close_recording(self.recording)
         else:
