@@ -274,3 +274,13 @@ def test_task_weights_set_how_often_each_task_is_drawn():
         _frame_weights(data, [1, 1])
     with pytest.raises(ValueError, match="finite weights"):
         _frame_weights(data, [1, -1, 1, 1])
+
+
+def test_bf16_autocast_training_lowers_the_loss_too():
+    opts = BCOptions(
+        steps=40, batch_size=8, lr=3e-3, warmup_steps=2, progress=False, log_every=1, amp=True
+    )
+    result = train_bc(CFG, demos(), opts, instructions=["a"] * 4)
+    losses = [h["loss"] for h in result.history]
+    assert sum(losses[-10:]) / 10 < 0.8 * sum(losses[:10]) / 10
+    assert all(p.dtype == torch.float32 for p in result.model.parameters())

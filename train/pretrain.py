@@ -82,6 +82,12 @@ class PretrainArgs:
             "help": "sampling weight per task id, e.g. 2 1 1 1 (default: uniform over frames)"
         },
     )
+    amp: bool = field(
+        default=False,
+        metadata={
+            "help": "bfloat16 autocast of the forward pass (faster on CPUs with AVX512-BF16)"
+        },
+    )
     warmup_steps: int = field(default=200, metadata={"help": "linear learning-rate warm-up steps"})
     hash_frames: int = field(
         default=2000,
@@ -126,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         init_from=args.init_from,
         task_weights=None if args.task_weights is None else list(args.task_weights),
         warmup_steps=args.warmup_steps,
+        amp=args.amp,
     )
     result = train_bc(config, data, options)
 

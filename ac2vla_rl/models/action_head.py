@@ -200,7 +200,7 @@ class DiffusionActionHead(nn.Module):
         noise = torch.randn(actions.shape, generator=generator, device=gen_device).to(actions)
         ab = self.alphas_cumprod[t].to(actions.dtype)[:, None, None]
         x_t = ab.sqrt() * actions + (1 - ab).sqrt() * noise
-        return F.mse_loss(self.net(x_t, t, z), noise)
+        return F.mse_loss(self.net(x_t, t, z).to(noise.dtype), noise)  # fp32 loss under autocast
 
     @torch.no_grad()
     def sample(
