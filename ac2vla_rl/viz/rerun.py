@@ -24,7 +24,8 @@ Entity paths (under ``<method>/`` when a ``method`` is given, e.g. ``dense/camer
 ``gates/cache``            ``("gates", "cache")`` p_cache
 ``route/cache_request``    ``("route", "cache_request")`` as 0/1
 ``route/cache_hit``        ``("route", "cache_hit")`` as 0/1
-``route/tokens_kept``      number of kept vision tokens (sum of ``token_mask``)
+``route/tokens_kept``      number of kept vision tokens (sum of ``token_mask``; 0 on a cache hit,
+                           when the backbone does not run)
 ``route/layers_run``       number of executed layers (sum of ``("route", "layer_mask")``)
 ``route/flops``            ``("route", "flops")`` in GFLOP
 ``action``                 ``action`` [A] (series ``x y z rx ry rz gripper`` for A = 7)
@@ -875,7 +876,7 @@ def _time_major(td: TensorDictBase) -> list[TensorDictBase]:
         raise ValueError("log_rollout needs a rollout with a time dimension, got batch size []")
     if td.ndim == 1:
         return [td]
-    names = td.names if td._has_names() else [None] * td.ndim
+    names = list(td.names)
     time_dim = names.index("time") if "time" in names else td.ndim - 1
     td = td.transpose(time_dim, td.ndim - 1) if time_dim != td.ndim - 1 else td
     flat = td.reshape(-1, td.shape[-1])
