@@ -6,7 +6,9 @@ router's p_cache is 0.5, so it requests reuse at every step and hits whenever th
 matches). Every method replays the same recorded closed-loop observation sequence (the dense
 teacher on Lift, ``--steps`` steps, with the action context of that run) with its own cache
 state, and the methods are timed round-robin, ``--repeats`` rounds, so machine noise falls on
-all alike; latency is the median per-step policy time. FLOPs are the policies' own counts
+all alike; latency is the median over rounds of each round's mean per-step policy time (a mean
+within a round, because cache hits make step times bimodal: the mean is what a closed loop
+pays). FLOPs are the policies' own counts
 (``("route", "flops")``, checked against ``FlopCounterMode`` on one step of each method).
 
 Also prints the cache key's hash rates on real frames: stability under tiny feature noise, how
@@ -131,7 +133,7 @@ def main() -> None:
         for name, pol in pols.items():
             pol.reset_noise(0)
             t, outs = run_sequence(pol, frames)
-            times[name] += t
+            times[name].append(statistics.fmean(t))  # this round's mean step time
             stats[name] = {
                 "flops": statistics.fmean(float(o["route", "flops"]) for o in outs),
                 "hit": statistics.fmean(float(o["route", "cache_hit"]) for o in outs),
