@@ -40,6 +40,7 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "DenseVLAPolicy",
     "GATE_KEYS",
+    "flatten_observation",
     "ROUTE_KEYS",
     "load_dense_vla",
 ]
@@ -81,6 +82,18 @@ def load_dense_vla(path: str | os.PathLike, device: torch.device | str | None = 
             f"{str(path)!r}: the weights do not fit the checkpoint's config: {err}"
         ) from err
     return model.to(device) if device is not None else model
+
+
+def flatten_observation(
+    tensordict: TensorDictBase, config: VLAConfig, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size, torch.device]:
+    """``pixels`` ``[B, 3, H, W]``, ``proprio`` ``[B, P]``, ``task_id`` ``[B, 1]`` on ``device``
+    from a tensordict of any batch shape, with that batch shape and the input's device."""
+    pixels = tensordict.get("pixels")
+    px = pixels.reshape(-1, *pixels.shape[-3:]).to(device)
+    proprio = tensordict.get("proprio").reshape(-1, config.proprio_dim).to(device)
+    task_id = tensordict.get("task_id").reshape(-1, 1).to(device)
+    return px, proprio, task_id, pixels.shape[:-3], pixels.device
 
 
 class DenseVLAPolicy(TensorDictModuleBase):
@@ -188,13 +201,8 @@ class DenseVLAPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
-        pixels = tensordict.get("pixels")
-        out_device = pixels.device
-        lead = pixels.shape[:-3]
         dev = self.device
-        px = pixels.reshape(-1, *pixels.shape[-3:]).to(dev)
-        proprio = tensordict.get("proprio").reshape(-1, cfg.proprio_dim).to(dev)
-        task_id = tensordict.get("task_id").reshape(-1, 1).to(dev)
+        px, proprio, task_id, lead, out_device = flatten_observation(tensordict, cfg, dev)
         model = self.model
         z = model.forward_z(px, proprio, task_id)
         chunk = model.sample_actions(z, generator=self.generator, steps=self.ddim_steps)

@@ -45,7 +45,7 @@ from ac2vla_rl.models.config import VLAConfig
 from ac2vla_rl.models.routed import CacheState, RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
 from ac2vla_rl.models.vla import DenseVLA
-from ac2vla_rl.policy.dense import GATE_KEYS, ROUTE_KEYS, load_dense_vla
+from ac2vla_rl.policy.dense import GATE_KEYS, ROUTE_KEYS, flatten_observation, load_dense_vla
 
 __all__ = [
     "CACHE_ENTRIES",
@@ -322,14 +322,9 @@ class RoutedVLAPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
-        pixels = tensordict.get("pixels")
-        out_device = pixels.device
-        lead = pixels.shape[:-3]
         dev = self.device
-        px = pixels.reshape(-1, *pixels.shape[-3:]).to(dev)
+        px, proprio, task_id, lead, out_device = flatten_observation(tensordict, cfg, dev)
         b = px.shape[0]
-        proprio = tensordict.get("proprio").reshape(-1, cfg.proprio_dim).to(dev)
-        task_id = tensordict.get("task_id").reshape(-1, 1).to(dev)
         hint = "wrap the env with ActionContextTransform.with_step_counter(env)"
         if self.model.axes:
             prev = self._get(tensordict, "prev_action", (cfg.action_dim,), hint)
