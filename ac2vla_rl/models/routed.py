@@ -63,9 +63,9 @@ from ac2vla_rl.models.cache import (
     vision_pool_stats,
 )
 from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale, topk_mask
-from ac2vla_rl.models.flops import head_flops, other_flops, vision_flops
+from ac2vla_rl.models.flops import backbone_layer_flops, head_flops, other_flops, vision_flops
 from ac2vla_rl.models.layer_skip import bin_gate, run_gated_blocks
-from ac2vla_rl.models.rope import RopeAngles
+from ac2vla_rl.models.rope import RopeAngles, apply_rope
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, cache_cue
 from ac2vla_rl.models.vla import DenseVLA
 from ac2vla_rl.transforms.action_context import quantize_delta_norm
@@ -79,7 +79,6 @@ __all__ = [
     "block_with_last_attention",
     "fastv_keep",
     "parse_axes",
-    "routed_layer_flops",
 ]
 
 #: the three ways of saving compute
@@ -162,12 +161,6 @@ class RoutedStep(NamedTuple):
     cache: CacheState | None
 
 
-def routed_layer_flops(n_tokens: torch.Tensor, d: int, mlp_ratio: int = 4) -> torch.Tensor:
-    """FLOPs of one block per sample with ``n_tokens`` ``[B]`` tokens (as ``backbone_layer_flops``)."""
-    s = n_tokens.double()
-    return 2 * s * d * d * (4 + 2 * mlp_ratio) + 4 * s * s * d
-
-
 def block_with_last_attention(
     block: Block, h: torch.Tensor, angles: RopeAngles, key_padding_mask: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -181,8 +174,6 @@ def block_with_last_attention(
     b, s, d = x.shape
     q, k, v = attn.qkv(x).view(b, s, 3, attn.n_heads, d // attn.n_heads).unbind(2)
     q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-    from ac2vla_rl.models.rope import apply_rope
-
     q, k = apply_rope(q, angles), apply_rope(k, angles)
     mask = None if key_padding_mask is None else key_padding_mask[:, None, None, :]
     y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
@@ -298,6 +289,7 @@ class RoutedVLA(nn.Module):
                 raise ValueError(f"static_drop layer {layer} out of range [0, {L - 1}]")
             mask[layer] = False
         self.register_buffer("static_layer_mask", mask, persistent=False)
+        self._fixed_flops_cache: dict[int | None, float] = {}
 
     @property
     def config(self):
@@ -326,6 +318,23 @@ class RoutedVLA(nn.Module):
         self.hash_scale.copy_(torch.as_tensor(std).reshape(-1).clamp_min(1e-6))
         self.hash_calibrated = True
 
+    def _fixed_flops(self, ddim_steps: int | None) -> float:
+        """FLOPs every sample's step counts whatever it hits or keeps (vision, text/proprio,
+        head, the cache key's hash, the router), computed once per ``ddim_steps``."""
+        if ddim_steps not in self._fixed_flops_cache:
+            cfg = self.config
+            total = vision_flops(cfg) + other_flops(cfg) + head_flops(cfg, 1, ddim_steps)
+            if "cache" in self.axes:
+                total += 2 * cfg.d_model * self.hash_proj.shape[1]
+            if self.router is not None and self.axes:
+                total += self.router.flops(
+                    cache="cache" in self.axes,
+                    tokens="tokens" in self.axes,
+                    layers="layers" in self.axes,
+                )
+            self._fixed_flops_cache[ddim_steps] = float(total)
+        return self._fixed_flops_cache[ddim_steps]
+
     # -- gates ----------------------------------------------------------------------------
     def _key_and_cue(self, V, action_delta, cache: CacheState | None, use_cache: bool):
         """The cache key (None when the cache axis is off), the router's cue and the probe."""
@@ -350,6 +359,8 @@ class RoutedVLA(nn.Module):
         hit, z_hit, slot = (None, None, None)
         if cache is not None:
             hit, z_hit, slot = cache_lookup(cache.z, cache.key, cache.valid, key)
+        if self.router is None:  # the visual-similarity cache has no router to feed
+            return key, None, hit, z_hit, slot
         cue = cache_cue(
             key[:, 0],
             rc.delta_bins,
@@ -477,14 +488,11 @@ class RoutedVLA(nn.Module):
             )
         V = t.encode_vision(pixels)
         E, text_mask = t.embed_text(task_id)
-        flops = torch.full((b,), float(vision_flops(cfg) + other_flops(cfg)), device=dev).double()
-        flops += head_flops(cfg, 1, ddim_steps)
+        flops = torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64)
 
         key = cue = hit = z_hit = slot = None
         if use_cache or (self.router is not None and self.axes):
             key, cue, hit, z_hit, slot = self._key_and_cue(V, action_delta, cache, use_cache)
-            if use_cache:
-                flops += 2 * cfg.d_model * self.hash_proj.shape[1]
         p_cache = token_scores = layer_probs = None
         if self.router is not None and self.axes:
             out = self.router(
@@ -499,7 +507,6 @@ class RoutedVLA(nn.Module):
                 layers=use_layers,
             )
             p_cache, token_scores, layer_probs = out.p_cache, out.token_scores, out.layer_probs
-            flops += self.router.flops(tokens=use_tokens, cache=use_cache, layers=use_layers)
         if use_cache and p_cache is None:  # visual-similarity cache: always request
             p_cache = torch.ones(b, 1, device=dev)
 
@@ -538,14 +545,16 @@ class RoutedVLA(nn.Module):
                 k = tmask.sum(-1)
                 n_txt = mm.sum(-1) if mm is not None else torch.full_like(k, Em.shape[1])
                 s_full = n_v + n_txt + 2
-                full = routed_layer_flops(s_full, cfg.d_model, cfg.mlp_ratio)
+                full = backbone_layer_flops(s_full.double(), cfg.d_model, cfg.mlp_ratio)
                 bb = (self.fastv_layer + 1) * full
                 bb += 2 * s_full.double() * cfg.d_model  # the extra attention-score row
                 rest = L - 1 - self.fastv_layer
-                bb += rest * routed_layer_flops(k + s_full - n_v, cfg.d_model, cfg.mlp_ratio)
+                bb += rest * backbone_layer_flops(
+                    (k + s_full - n_v).double(), cfg.d_model, cfg.mlp_ratio
+                )
             else:
                 zm, n_tok = self.backbone_z(Vm, Em, mm, pm, tmask, lmask)
-                per_layer = routed_layer_flops(n_tok, cfg.d_model, cfg.mlp_ratio)
+                per_layer = backbone_layer_flops(n_tok.double(), cfg.d_model, cfg.mlp_ratio)
                 runs = L if lmask is None else lmask.sum(-1)
                 bb = per_layer * runs
             z[miss] = zm
