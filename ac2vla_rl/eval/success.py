@@ -1,8 +1,10 @@
 """Closed-loop success rate of a policy on a registered task, with explicit per-episode seeds.
 
-Episode ``i`` runs with the env seeded ``seed + i`` (and, for policies with ``reset_noise``, the
-policy's noise reseeded ``seed + i``), so every episode is reproducible on its own: the same
-``seed`` gives the same result whatever the number of ``workers``.
+Episodes are gathered by a TorchRL :class:`~torchrl.collectors.Collector` yielding complete
+trajectories (one per worker process). Episode ``i`` runs with the env seeded ``seed + i`` (and,
+for policies with ``reset_noise``, the policy's noise reseeded ``seed + i``), so every episode
+is reproducible on its own: the same ``seed`` gives the same result whatever the number of
+``workers``.
 
 Examples:
     >>> import torch
@@ -101,26 +103,44 @@ def _run_episodes(
     env_options: dict[str, Any],
     threads: int | None = None,
 ) -> list[tuple[bool, int, dict[str, float]]]:
+    """Episodes ``seed + i`` for ``i`` in ``indices``, gathered by one TorchRL ``Collector``.
+
+    The collector yields one complete trajectory per iteration (``trajs_per_batch=1``, polled
+    a step at a time so nothing runs past the episode's end); before each one the env is
+    reseeded and reset and the policy's noise reseeded, so episode ``i`` depends on
+    ``seed + i`` alone.
+    """
+    from torchrl.collectors import Collector
+
     if threads is not None:
         torch.set_num_threads(threads)
     env = make_eval_env(task, **env_options)
     if getattr(policy, "needs_cache", False):  # a routed policy reusing cognition features
         env.append_transform(policy.cache_transform())
-    horizon = env.base_env.horizon
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=1,
+        trajs_per_batch=1,
+        traj_format="cat",
+        total_frames=-1,
+        track_traj_ids=True,
+    )
     out = []
     try:
+        batches = iter(collector)
         for i in indices:
-            env.set_seed(seed + i)
+            collector.set_seed(seed + i)
             if hasattr(policy, "reset_noise"):
                 policy.reset_noise(seed + i)
-            with torch.no_grad():
-                td = env.rollout(
-                    horizon, policy, break_when_any_done=True, auto_cast_to_device=True
-                )
+            collector.reset()  # the episode starts from the state ``seed + i`` gives
+            td = next(batches)
             success = bool(td["next", "success"].any())
             out.append((success, int(td.shape[0]), _route_stats(td)))
     finally:
-        env.close()
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
     return out
 
 
