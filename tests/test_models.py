@@ -177,8 +177,35 @@ def test_adaptive_ensembler_weights_overlapping_predictions():
     assert torch.allclose(ens.update(torch.full((3, 2), 3.0)), torch.full((2,), 2.0))
     ens.reset()
     assert torch.equal(ens.update(torch.full((3, 2), 5.0)), torch.full((2,), 5.0))
-    with pytest.raises(ValueError, match="one env"):
-        ens.update(torch.zeros(2, 3, 2))
+    with pytest.raises(ValueError, match=r"chunk must be \[B, 3, A\]"):
+        ens.update(torch.zeros(2, 4, 2))
+
+
+def test_adaptive_ensembler_weights_follow_similarity_to_the_newest_prediction():
+    ens = AdaptiveEnsembler(chunk_len=2, alpha=2.0)
+    ens.update(torch.tensor([[9.0, 9.0], [1.0, 0.0]]))  # predicts [1, 0] for the next step
+    out = ens.update(torch.tensor([[0.0, 1.0], [5.0, 5.0]]))  # newest: [0, 1], cos = 0 and 1
+    w_old, w_new = torch.softmax(torch.tensor([0.0, 2.0]), 0)
+    torch.testing.assert_close(out, torch.tensor([w_old, w_new]))
+
+
+def test_batched_ensembler_equals_one_ensembler_per_env_with_per_env_resets():
+    g = torch.Generator().manual_seed(0)
+    batched = AdaptiveEnsembler(chunk_len=4, alpha=0.5)
+    singles = [AdaptiveEnsembler(chunk_len=4, alpha=0.5) for _ in range(3)]
+    for t in range(10):
+        if t == 6:  # env 1 starts a new episode
+            batched.reset(torch.tensor([False, True, False]))
+            singles[1].reset()
+        chunk = torch.randn(3, 4, 7, generator=g)
+        out = batched.update(chunk)
+        ref = torch.stack([s.update(chunk[i]) for i, s in enumerate(singles)])
+        torch.testing.assert_close(out, ref, rtol=0, atol=1e-6)
+        if t == 6:
+            assert torch.equal(out[1], chunk[1, 0])  # a fresh history: the chunk's own action
+            assert not torch.allclose(out[0], chunk[0, 0])
+    with pytest.raises(ValueError, match="holds 3"):
+        batched.update(torch.zeros(2, 4, 7))
 
 
 @pytest.mark.parametrize("cfg", [tiny(), VLAConfig()], ids=["tiny", "default"])

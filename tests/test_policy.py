@@ -112,12 +112,18 @@ def test_same_noise_seed_gives_identical_actions():
     assert torch.equal(p(obs(2))["action_chunk"], first)
 
 
-def test_ensembling_single_env_resets_at_step_zero():
+def test_ensembling_blends_chunks_per_env_and_restarts_where_step_count_is_zero():
     policy = make_policy(ensemble=True)
-    out = policy(obs())
-    assert out["action"].shape == (7,)
-    with pytest.raises(ValueError, match="one env"):
-        policy(obs(2))
+    first = policy(obs(2))  # both envs start (step_count 0): the chunk's own first action
+    assert torch.equal(first["action"], first["action_chunk"][:, 0].clamp(-1, 1))
+    td = obs(2)
+    td["step_count"] = torch.tensor([[1], [0]])  # env 0 goes on, env 1 starts again
+    second = policy(td)
+    own = second["action_chunk"][:, 0].clamp(-1, 1)
+    assert torch.equal(second["action"][1], own[1])
+    assert not torch.allclose(second["action"][0], own[0])  # blended with step 0's chunk
+    single = make_policy(ensemble=True)
+    assert single(obs())["action"].shape == (7,)
 
 
 def test_checkpoint_round_trip_gives_same_outputs(tmp_path):

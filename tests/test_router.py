@@ -223,6 +223,18 @@ def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
         )
 
 
+def test_routed_policy_ensembles_like_the_dense_policy():
+    teacher = tiny_teacher()
+    dense = DenseVLAPolicy(teacher, seed=3, ensemble=True)
+    routed = RoutedVLAPolicy(teacher, mode="dense", seed=3, ensemble=True)
+    for step in range(3):
+        td = obs(2, seed=step)
+        td["step_count"] = torch.full((2, 1), step)
+        a, r = dense(td.clone()), routed(td.clone())
+        assert torch.equal(a["action"], r["action"]), step
+    assert not torch.equal(r["action"], r["action_chunk"][:, 0].clamp(-1, 1))
+
+
 def test_dense_mode_needs_no_action_context_and_writes_dense_gates():
     teacher = tiny_teacher()
     td = obs(2).exclude("prev_action", "action_delta", "step_count")

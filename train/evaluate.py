@@ -72,8 +72,6 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     torch.set_num_threads(opts.threads)
     routed = opts.mode != "dense" or opts.router is not None or opts.method != "ac2"
     if routed:
-        if opts.ensemble:
-            raise SystemExit("--ensemble is only available for the dense policy")
         base = RoutedVLAPolicy.from_checkpoint(
             opts.checkpoint,
             opts.router,
@@ -82,6 +80,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             keep_ratio=opts.keep_ratio,
             tau_cache=opts.tau_cache,
             num_layers_skipped=opts.layers_skipped,
+            ensemble=opts.ensemble,
         )
     else:
         base = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)

@@ -40,6 +40,8 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "DenseVLAPolicy",
     "GATE_KEYS",
+    "ensembled_action",
+    "episode_starts",
     "flatten_observation",
     "ROUTE_KEYS",
     "load_dense_vla",
@@ -96,6 +98,33 @@ def flatten_observation(
     return px, proprio, task_id, pixels.shape[:-3], pixels.device
 
 
+def episode_starts(tensordict: TensorDictBase, n: int) -> torch.Tensor:
+    """``[n]`` bool: the samples that start an episode (``is_init`` True or ``step_count`` 0;
+    all False when the input has neither key)."""
+    starts = torch.zeros(n, dtype=torch.bool)
+    count = tensordict.get("step_count", None)
+    if count is not None:
+        starts |= count.reshape(n).cpu() == 0
+    init = tensordict.get("is_init", None)
+    if init is not None:
+        starts |= init.reshape(n).cpu().bool()
+    return starts
+
+
+def ensembled_action(
+    ensembler: AdaptiveEnsembler, tensordict: TensorDictBase, chunk: torch.Tensor
+) -> torch.Tensor:
+    """The ensembled action ``[n, A]`` of this step's chunks ``[n, H+1, A]``: the envs that
+    start an episode (:func:`episode_starts`) forget their earlier chunks first."""
+    starts = episode_starts(tensordict, chunk.shape[0])
+    held = ensembler.batch_size
+    if held is not None and (held != chunk.shape[0] or bool(starts.all())):
+        ensembler.reset()  # a new batch of envs, or every env starts again
+    else:
+        ensembler.reset(starts)
+    return ensembler.update(chunk)
+
+
 class DenseVLAPolicy(TensorDictModuleBase):
     """Dense VLA policy: every vision token, every layer, a fresh backbone pass every step.
 
@@ -108,8 +137,9 @@ class DenseVLAPolicy(TensorDictModuleBase):
             ``None`` draws the DDIM noise from the global RNG.
         device: device to run on (the model is moved there); the input's tensors are moved
             to it and the outputs are written back on the input's device.
-        ensemble: CogACT adaptive action ensembling of overlapping chunks (one env only;
-            reset when ``step_count`` is 0 or ``is_init`` is True in the input).
+        ensemble: CogACT adaptive action ensembling of overlapping chunks, per env of the
+            batch (an env's history is reset where ``step_count`` is 0 or ``is_init`` is True
+            in the input: wrap the env with ``StepCounter`` or ``InitTracker``).
         ensemble_alpha: the ensembling temperature.
         ddim_steps: DDIM steps (``config.ddim_steps`` when None).
 
@@ -208,7 +238,7 @@ class DenseVLAPolicy(TensorDictModuleBase):
         chunk = model.sample_actions(z, generator=self.generator, steps=self.ddim_steps)
         action = chunk[:, 0]
         if self.ensembler is not None:
-            action = self._ensemble(tensordict, chunk)
+            action = ensembled_action(self.ensembler, tensordict, chunk)
         n = px.shape[0]
         ones = torch.ones
         out = {
@@ -236,15 +266,6 @@ class DenseVLAPolicy(TensorDictModuleBase):
 
     def _step_flops(self, task_id: torch.Tensor) -> torch.Tensor:
         return self._flops_by_task[task_id.reshape(-1)]
-
-    def _ensemble(self, tensordict: TensorDictBase, chunk: torch.Tensor) -> torch.Tensor:
-        if chunk.shape[0] != 1:
-            raise ValueError(f"action ensembling handles one env; got a batch of {chunk.shape[0]}")
-        for key in ("step_count", "is_init"):
-            flag = tensordict.get(key, None)
-            if flag is not None and bool((flag == 0).all() if key == "step_count" else flag.all()):
-                self.ensembler.reset()
-        return self.ensembler.update(chunk[0])[None]
 
     # -- checkpoints -------------------------------------------------------------------
     def checkpoint_dict(self, metadata: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -42,10 +42,17 @@ from tensordict.nn import TensorDictModuleBase
 
 from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
 from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.ensemble import AdaptiveEnsembler
 from ac2vla_rl.models.routed import CacheState, RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
 from ac2vla_rl.models.vla import DenseVLA
-from ac2vla_rl.policy.dense import GATE_KEYS, ROUTE_KEYS, flatten_observation, load_dense_vla
+from ac2vla_rl.policy.dense import (
+    GATE_KEYS,
+    ROUTE_KEYS,
+    ensembled_action,
+    flatten_observation,
+    load_dense_vla,
+)
 
 __all__ = [
     "CACHE_ENTRIES",
@@ -136,6 +143,10 @@ class RoutedVLAPolicy(TensorDictModuleBase):
         seed: the DDIM noise generator's seed (as :class:`~ac2vla_rl.policy.DenseVLAPolicy`).
         device: where the model runs; outputs go back to the input's device.
         ddim_steps: DDIM steps (the teacher's config when None).
+        ensemble: CogACT adaptive ensembling of overlapping chunks per env, as
+            :class:`~ac2vla_rl.policy.DenseVLAPolicy` (``action`` is then the ensembled one;
+            ``action_chunk`` stays this step's chunk).
+        ensemble_alpha: the ensembling temperature.
         **kwargs: further :class:`~ac2vla_rl.models.routed.RoutedVLA` options
             (``fastv_layer``, ``static_drop``, ``similarity_bits``, ``router_config``).
 
@@ -175,6 +186,8 @@ class RoutedVLAPolicy(TensorDictModuleBase):
         seed: int | None = None,
         device: torch.device | str | None = None,
         ddim_steps: int | None = None,
+        ensemble: bool = False,
+        ensemble_alpha: float = 0.1,
         **kwargs: Any,
     ):
         super().__init__()
@@ -195,6 +208,9 @@ class RoutedVLAPolicy(TensorDictModuleBase):
             self.model.to(device)
         self.mode = mode
         self.ddim_steps = ddim_steps
+        self.ensembler = (
+            AdaptiveEnsembler(teacher.config.chunk_len, ensemble_alpha) if ensemble else None
+        )
         self.generator: torch.Generator | None = None
         self.reset_noise(seed)
         self.in_keys = ["pixels", "proprio", "task_id"]
@@ -356,8 +372,11 @@ class RoutedVLAPolicy(TensorDictModuleBase):
             generator=self.generator,
             ddim_steps=self.ddim_steps,
         )
+        action = out.chunk[:, 0]
+        if self.ensembler is not None:
+            action = ensembled_action(self.ensembler, tensordict, out.chunk)
         values = {
-            "action": out.chunk[:, 0].clamp(-1.0, 1.0),
+            "action": action.clamp(-1.0, 1.0),
             "action_chunk": out.chunk,
             ("gates", "cache"): out.p_cache,
             ("gates", "tokens"): out.token_scores,
