@@ -31,7 +31,7 @@ import math
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 
 from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
-from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
 from ac2vla_rl.models.vla import DenseVLA
 
 __all__ = [
@@ -576,8 +576,4 @@ def _closed_loop(model: DenseVLA, opts: BCOptions, evaluate) -> dict[str, float]
 
 def options_from_dict(data: dict[str, Any]) -> BCOptions:
     """:class:`BCOptions` from a plain dict (unknown keys raise ``ValueError``)."""
-    known = {f.name for f in fields(BCOptions)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"unknown BCOptions fields: {', '.join(unknown)}")
-    return BCOptions(**data)
+    return dataclass_from_dict(BCOptions, data)

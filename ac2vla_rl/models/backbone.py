@@ -19,6 +19,8 @@ Examples:
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -40,8 +42,16 @@ class Attention(nn.Module):
         self.dropout = dropout
 
     def forward(
-        self, x: torch.Tensor, angles: RopeAngles | None, mask: torch.Tensor | None = None
-    ) -> torch.Tensor:
+        self,
+        x: torch.Tensor,
+        angles: RopeAngles | None,
+        mask: torch.Tensor | None = None,
+        *,
+        last_scores: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """``x`` ``[B, S, d]`` -> ``[B, S, d]``; with ``last_scores`` also the last query's
+        attention weights ``[B, S]`` (mean over heads), from one extra ``1 x S`` score row per
+        head (FastV's ranking signal), not a second attention pass."""
         b, s, d = x.shape
         q, k, v = self.qkv(x).view(b, s, 3, self.n_heads, d // self.n_heads).unbind(2)
         q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, S, Dh]
@@ -51,7 +61,13 @@ class Attention(nn.Module):
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
-        return self.proj(y.transpose(1, 2).reshape(b, s, d))
+        out = self.proj(y.transpose(1, 2).reshape(b, s, d))
+        if not last_scores:
+            return out
+        scores = (q[:, :, -1:] @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])  # [B, H, 1, S]
+        if attn_mask is not None:
+            scores = scores.masked_fill(~attn_mask, float("-inf"))
+        return out, scores.softmax(-1).mean(1)[:, 0]
 
 
 class MLP(nn.Module):

@@ -33,7 +33,17 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["VLAConfig"]
+__all__ = ["VLAConfig", "dataclass_from_dict"]
+
+
+def dataclass_from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """``cls(**data)`` for a dataclass ``cls``; keys that are not its fields raise ``ValueError``
+    naming them (configs and options read back from checkpoints)."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {', '.join(unknown)}")
+    return cls(**data)
 
 
 @dataclass
@@ -147,8 +157,4 @@ class VLAConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLAConfig:
         """Build from :meth:`to_dict`'s output; unknown keys raise ``ValueError``."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown VLAConfig fields: {', '.join(unknown)}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data)

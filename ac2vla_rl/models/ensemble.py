@@ -66,7 +66,7 @@ class AdaptiveEnsembler:
             raise ValueError(
                 f"reset mask of {mask.shape[0]} envs; the ensembler holds {self._valid.shape[0]}"
             )
-        self._valid[mask] = False
+        self._valid &= ~mask.bool()[:, None]
 
     def update(self, chunk: torch.Tensor) -> torch.Tensor:
         """Store ``chunk`` ``[B, H+1, A]`` (or ``[H+1, A]``) predicted now and return the

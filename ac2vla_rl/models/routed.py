@@ -44,12 +44,10 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ac2vla_rl.models.backbone import Block
@@ -65,7 +63,7 @@ from ac2vla_rl.models.cache import (
 from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale, topk_mask
 from ac2vla_rl.models.flops import backbone_layer_flops, head_flops, other_flops, vision_flops
 from ac2vla_rl.models.layer_skip import bin_gate, run_gated_blocks
-from ac2vla_rl.models.rope import RopeAngles, apply_rope
+from ac2vla_rl.models.rope import RopeAngles
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, cache_cue
 from ac2vla_rl.models.vla import DenseVLA
 from ac2vla_rl.transforms.action_context import quantize_delta_norm
@@ -166,23 +164,13 @@ def block_with_last_attention(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One block's forward, also returning the last token's attention ``[B, S]`` (head mean).
 
-    The same computation as ``block(h, angles, mask)``; the last query's attention weights come
-    from one extra ``1 x S`` score row per head (FastV's ranking signal), not a second pass.
+    The same computation as ``block(h, angles, mask)``; the attention weights come from
+    ``Attention(..., last_scores=True)``: one extra ``1 x S`` score row per head, not a second
+    pass.
     """
-    attn = block.attn
-    x = block.ln1(h)
-    b, s, d = x.shape
-    q, k, v = attn.qkv(x).view(b, s, 3, attn.n_heads, d // attn.n_heads).unbind(2)
-    q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
-    q, k = apply_rope(q, angles), apply_rope(k, angles)
-    mask = None if key_padding_mask is None else key_padding_mask[:, None, None, :]
-    y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    h = h + attn.proj(y.transpose(1, 2).reshape(b, s, d))
-    h = h + block.mlp(block.ln2(h))
-    scores = (q[:, :, -1:] @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])  # [B, H, 1, S]
-    if mask is not None:
-        scores = scores.masked_fill(~mask, float("-inf"))
-    return h, scores.softmax(-1).mean(1)[:, 0]
+    a, scores = block.attn(block.ln1(h), angles, key_padding_mask, last_scores=True)
+    h = h + a
+    return h + block.mlp(block.ln2(h)), scores
 
 
 def fastv_keep(attention: torch.Tensor, n_vision: int, keep: float | int) -> torch.Tensor:

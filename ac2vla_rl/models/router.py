@@ -32,14 +32,14 @@ Examples:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
 
 __all__ = [
     "ActionPriorRouter",
@@ -100,11 +100,7 @@ class RouterConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RouterConfig:
         """From :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown RouterConfig fields: {', '.join(unknown)}")
-        return cls(**data)
+        return dataclass_from_dict(cls, data)
 
 
 class RouterOutput(NamedTuple):

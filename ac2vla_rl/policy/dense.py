@@ -40,6 +40,7 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "DenseVLAPolicy",
     "GATE_KEYS",
+    "dense_vla_from_dict",
     "ensembled_action",
     "episode_starts",
     "flatten_observation",
@@ -71,7 +72,16 @@ def load_dense_vla(path: str | os.PathLike, device: torch.device | str | None = 
         ValueError: corrupt file, wrong format or version, missing keys, an invalid config, or
             weights that do not fit the config (the message names the mismatched entries).
     """
-    data = read_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
+    return dense_vla_from_dict(
+        read_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION), path, device
+    )
+
+
+def dense_vla_from_dict(
+    data: dict[str, Any], path: str | os.PathLike, device: torch.device | str | None = None
+) -> DenseVLA:
+    """The :class:`DenseVLA` of an already read and checked checkpoint dict (``path`` names it in
+    errors); :func:`load_dense_vla` without reading the file again."""
     try:
         config = VLAConfig.from_dict(dict(data["config"]))
     except (TypeError, ValueError) as err:
@@ -98,16 +108,16 @@ def flatten_observation(
     return px, proprio, task_id, pixels.shape[:-3], pixels.device
 
 
-def episode_starts(tensordict: TensorDictBase, n: int) -> torch.Tensor:
-    """``[n]`` bool: the samples that start an episode (``is_init`` True or ``step_count`` 0;
-    all False when the input has neither key)."""
-    starts = torch.zeros(n, dtype=torch.bool)
+def episode_starts(tensordict: TensorDictBase, n: int, device: torch.device) -> torch.Tensor:
+    """``[n]`` bool on ``device``: the samples that start an episode (``is_init`` True or
+    ``step_count`` 0; all False when the input has neither key)."""
+    starts = torch.zeros(n, dtype=torch.bool, device=device)
     count = tensordict.get("step_count", None)
     if count is not None:
-        starts |= count.reshape(n).cpu() == 0
+        starts |= count.reshape(n).to(device) == 0
     init = tensordict.get("is_init", None)
     if init is not None:
-        starts |= init.reshape(n).cpu().bool()
+        starts |= init.reshape(n).to(device, torch.bool)
     return starts
 
 
@@ -115,13 +125,11 @@ def ensembled_action(
     ensembler: AdaptiveEnsembler, tensordict: TensorDictBase, chunk: torch.Tensor
 ) -> torch.Tensor:
     """The ensembled action ``[n, A]`` of this step's chunks ``[n, H+1, A]``: the envs that
-    start an episode (:func:`episode_starts`) forget their earlier chunks first."""
-    starts = episode_starts(tensordict, chunk.shape[0])
-    held = ensembler.batch_size
-    if held is not None and (held != chunk.shape[0] or bool(starts.all())):
-        ensembler.reset()  # a new batch of envs, or every env starts again
-    else:
-        ensembler.reset(starts)
+    start an episode (:func:`episode_starts`) forget their earlier chunks first; a batch of
+    another size starts afresh."""
+    if ensembler.batch_size not in (None, chunk.shape[0]):
+        ensembler.reset()
+    ensembler.reset(episode_starts(tensordict, chunk.shape[0], chunk.device))
     return ensembler.update(chunk)
 
 

@@ -47,11 +47,13 @@ from ac2vla_rl.models.routed import CacheState, RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
 from ac2vla_rl.models.vla import DenseVLA
 from ac2vla_rl.policy.dense import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
     GATE_KEYS,
     ROUTE_KEYS,
+    dense_vla_from_dict,
     ensembled_action,
     flatten_observation,
-    load_dense_vla,
 )
 
 __all__ = [
@@ -110,8 +112,8 @@ def add_vision_pool_stats(
     policies built from that checkpoint calibrate their cache hash with it."""
     from ac2vla_rl.models.cache import vision_pool_stats
 
-    data = read_checkpoint(path, "ac2vla_rl.dense_vla", 1)
-    model = load_dense_vla(path)
+    data = read_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
+    model = dense_vla_from_dict(data, path)
     mean, std = vision_pool_stats(model.encode_vision, pixels, batch_size)
     stats = {"mean": mean, "std": std, "frames": int(pixels.shape[0])}
     data["metadata"] = {**dict(data.get("metadata", {})), "vision_pool_stats": stats}
@@ -244,7 +246,8 @@ class RoutedVLAPolicy(TensorDictModuleBase):
             >>> p.model.axes == {"tokens"}
             True
         """
-        teacher = load_dense_vla(teacher_path)
+        data = read_checkpoint(teacher_path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
+        teacher = dense_vla_from_dict(data, teacher_path)
         router, hash_stats = None, None
         if router_path is not None:
             router, meta = load_router(router_path, teacher.config)
@@ -253,8 +256,7 @@ class RoutedVLAPolicy(TensorDictModuleBase):
                 kwargs["method"] = "visual-only"
         policy = cls(teacher, router, mode=mode, device=device, **kwargs)
         if hash_stats is None:
-            meta = torch.load(teacher_path, map_location="cpu", weights_only=True)["metadata"]
-            hash_stats = meta.get("vision_pool_stats")
+            hash_stats = dict(data.get("metadata", {})).get("vision_pool_stats")
         if hash_stats is not None:
             policy.model.calibrate_hash(mean=hash_stats["mean"], std=hash_stats["std"])
         elif "cache" in policy.model.axes:
