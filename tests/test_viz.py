@@ -30,7 +30,7 @@ from ac2vla_rl.viz import (
     token_overlay,
 )
 from ac2vla_rl.viz.__main__ import main as viz_main
-from ac2vla_rl.viz.record import load_rollout, make_policy, record
+from ac2vla_rl.viz.record import load_rollout, make_policy, record, replay
 
 TINY = VLAConfig(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, image_size=32)
 
@@ -280,6 +280,7 @@ def test_cli_record_then_replay_of_the_stored_rollout_gives_the_same_paths(tmp_p
     replayed = tmp_path / "replay.rrd"
     assert viz_main([str(rollouts / "dense"), "--out", str(replayed)]) == {"rollout": 4}
     recorded, again = read_recording(out), read_recording(replayed)
+    assert set(ENTITY_PATHS) <= set(recorded)  # read_recording is a defaultdict: check presence
     for path in ENTITY_PATHS:
         assert sorted(recorded[path]["step"]) == sorted(again[path]["step"]), path
     assert sorted(again["camera/image"]["step"]) == [0, 1, 2, 3]
@@ -289,18 +290,30 @@ def test_cli_record_then_replay_of_the_stored_rollout_gives_the_same_paths(tmp_p
     assert (tmp_path / "rollout.rrd").exists()
 
 
+def test_replay_of_saved_rollouts_of_joined_modes_uses_path_safe_prefixes(tmp_path):
+    """A saved "tokens+layers" run replays under the same prefix record() gave it."""
+    dense = DenseVLAPolicy(config=TINY, seed=0)
+    both = RoutedVLAPolicy(DenseVLA(TINY), mode="tokens+layers", keep_ratio=0.5, seed=0)
+    rollouts = tmp_path / "rollouts"
+    record(
+        "Lift",
+        {"dense": dense, "tokens+layers": both},
+        episodes=1,
+        out=tmp_path / "run.rrd",
+        max_steps=2,
+        save_rollouts=rollouts,
+    )
+    assert replay(rollouts, out=tmp_path / "again.rrd") == {"dense": 2, "tokens+layers": 2}
+    data = read_recording(tmp_path / "again.rrd")
+    assert sorted(data["tokens_layers/camera/image"]["step"]) == [0, 1]
+
+
 def test_make_policy_builds_the_dense_teacher_or_the_routed_policy():
     dense = make_policy("dense")
     assert isinstance(dense, DenseVLAPolicy)
     assert dense.config == load_dense_vla(ac2vla_rl.DEFAULT_TEACHER).config
     routed = make_policy("tokens", keep_ratio=0.5)
     assert isinstance(routed, RoutedVLAPolicy) and routed.model.axes == {"tokens"}
-
-
-def test_make_policy_names_the_missing_routed_policy(monkeypatch):
-    monkeypatch.delattr(ac2vla_rl.policy, "RoutedVLAPolicy")
-    with pytest.raises(RuntimeError, match="RoutedVLAPolicy.*mode 'dense'"):
-        make_policy("routed")
 
 
 def test_bad_inputs_raise_errors_that_say_what_is_accepted(tmp_path):

@@ -40,8 +40,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
 
 import ac2vla_rl
+from ac2vla_rl.models.routed import AXES, parse_axes
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.viz.rerun import RerunLogger, close_recording, log_rollout, open_recording
 
 __all__ = [
@@ -56,19 +59,25 @@ __all__ = [
     "save_rollout",
 ]
 
-#: the accepted ``mode`` values: the dense teacher, and the routed policy's modes (these may
-#: also be joined by ``"+"``, e.g. ``"tokens+layers"``)
-MODES = ("dense", "routed", "cache", "tokens", "layers")
+#: the accepted ``mode`` values: the dense teacher, and the routed policy's modes (the axes
+#: may also be joined by ``"+"``, e.g. ``"tokens+layers"``; :func:`~ac2vla_rl.models.routed.parse_axes`)
+MODES = ("dense", "routed", *AXES)
 
 
 def _check_mode(mode: str) -> None:
-    parts = mode.split("+") if isinstance(mode, str) else [mode]
-    if mode == "dense" or (parts and all(p in MODES[1:] for p in parts)):
-        return
-    raise ValueError(
-        f"unknown mode {mode!r}; accepted modes: {', '.join(MODES)} (the routed ones may be "
-        "joined by '+', e.g. 'tokens+layers')"
-    )
+    try:
+        parse_axes(mode)
+    except (TypeError, ValueError) as err:
+        raise ValueError(
+            f"unknown mode {mode!r}; accepted modes: {', '.join(MODES)} (the axes may be "
+            "joined by '+', e.g. 'tokens+layers')"
+        ) from err
+
+
+def _prefixes(methods: list[str]) -> list[str | None]:
+    """Entity-path prefixes of a recording's methods: none for one method, else the method
+    names as path segments (``"tokens+layers"`` -> ``"tokens_layers"``)."""
+    return [m.replace("+", "_") for m in methods] if len(methods) > 1 else [None]
 
 
 def make_policy(
@@ -84,12 +93,11 @@ def make_policy(
     """The policy a recording runs: the dense teacher, or the routed policy in ``mode``.
 
     ``"dense"`` loads :class:`~ac2vla_rl.policy.DenseVLAPolicy` from ``teacher``; the other modes
-    load ``ac2vla_rl.policy.RoutedVLAPolicy`` (imported only then) from ``teacher`` and the
+    load :class:`~ac2vla_rl.policy.RoutedVLAPolicy` from ``teacher`` and the
     ``router`` checkpoint, with the given ``keep_ratio`` and ``tau_cache``.
 
     Raises:
         ValueError: unknown ``mode``, or a ``router`` with ``mode="dense"``.
-        RuntimeError: a routed mode while ``RoutedVLAPolicy`` is not available in this install.
 
     Examples:
         >>> from ac2vla_rl.viz.record import make_policy
@@ -103,19 +111,7 @@ def make_policy(
                 f"a router checkpoint ({str(router)!r}) needs a routed mode "
                 f"({', '.join(MODES[1:])}), not 'dense'"
             )
-        from ac2vla_rl.policy import DenseVLAPolicy
-
         return DenseVLAPolicy.from_checkpoint(teacher, seed=seed, device=device)
-    try:
-        from ac2vla_rl.policy import RoutedVLAPolicy
-    except ImportError as err:
-        raise RuntimeError(
-            f"mode {mode!r} runs ac2vla_rl.policy.RoutedVLAPolicy, which this install does not "
-            f"provide yet ({err}); record the dense teacher with mode 'dense'"
-        ) from err
-    kwargs: dict[str, Any] = {}
-    if device is not None:
-        kwargs["device"] = device
     return RoutedVLAPolicy.from_checkpoint(
         teacher,
         router_path=router,
@@ -123,27 +119,16 @@ def make_policy(
         keep_ratio=keep_ratio,
         tau_cache=tau_cache,
         seed=seed,
-        **kwargs,
+        device=device,
     )
-
-
-def _cache_transform(policy: Any) -> Any:
-    """The policy's own cache transform (``RoutedVLAPolicy.cache_transform()``), else one slot
-    (T_cache = 1) of the model width (a dense policy ignores it)."""
-    if hasattr(policy, "cache_transform"):
-        return policy.cache_transform()
-    from ac2vla_rl.transforms import CognitionCacheTransform
-
-    config = getattr(policy, "config", None)
-    return CognitionCacheTransform(slots=1, feature_dim=getattr(config, "d_model", 1))
 
 
 def make_record_env(
     task: str | int, policy: Any, *, max_steps: int | None = None, **env_kwargs: Any
 ) -> EnvBase:
-    """:func:`~ac2vla_rl.eval.make_eval_env` at the policy's image size, with the cognition-cache
-    state (:class:`~ac2vla_rl.transforms.CognitionCacheTransform`) a routed policy carries (a
-    dense policy ignores it; every method runs in the same env).
+    """:func:`~ac2vla_rl.eval.make_eval_env` at the policy's image size, plus the policy's
+    :class:`~ac2vla_rl.transforms.CognitionCacheTransform` when it reuses cognition features
+    (``needs_cache``), as :func:`~ac2vla_rl.eval.evaluate_success` builds it.
 
     Examples:
         >>> from ac2vla_rl.models import VLAConfig
@@ -152,8 +137,8 @@ def make_record_env(
         >>> policy = DenseVLAPolicy(config=VLAConfig(d_model=32, n_heads=2, n_layers=2,
         ...                                          head_width=32, head_heads=2))
         >>> env = make_record_env("Lift", policy, max_steps=2)
-        >>> env.reset()["cache", "z"].shape
-        torch.Size([1, 32])
+        >>> env.reset()["step_count"].shape, "cache" in env.reset().keys()
+        (torch.Size([1]), False)
         >>> env.close()
     """
     from ac2vla_rl.eval import make_eval_env
@@ -161,7 +146,8 @@ def make_record_env(
     config = getattr(policy, "config", None)
     image_size = getattr(config, "image_size", 84)
     env = make_eval_env(task, image_size=image_size, max_steps=max_steps, **env_kwargs)
-    env.append_transform(_cache_transform(policy))
+    if getattr(policy, "needs_cache", False):
+        env.append_transform(policy.cache_transform())
     return env
 
 
@@ -172,11 +158,11 @@ def record_episode(
     logger: RerunLogger | None,
     *,
     seed: int,
-    max_steps: int | None = None,
     start_step: int | None = None,
     keep: bool = False,
 ) -> dict[str, Any]:
-    """Run one closed-loop episode (env and policy noise seeded ``seed``), logging each step.
+    """Run one closed-loop episode (env and policy noise seeded ``seed``) up to the env's
+    horizon, logging each step.
 
     Returns:
         ``{"success": bool, "length": int, "wall_s": float, "rollout": TensorDict [T] or None}``
@@ -185,7 +171,7 @@ def record_episode(
     env.set_seed(seed)
     if hasattr(policy, "reset_noise"):
         policy.reset_noise(seed)
-    horizon = max_steps or env.base_env.horizon
+    horizon = env.base_env.horizon
     task = getattr(env.base_env, "task", None)
     if logger is not None:
         logger.new_episode(getattr(task, "name", None), seed=seed, start_step=start_step)
@@ -195,8 +181,7 @@ def record_episode(
     start = time.perf_counter()
     td = env.reset()
     for _ in range(horizon):
-        td = policy(td)
-        td, td_next = env.step_and_maybe_reset(td)
+        td = env.step(policy(td))
         length += 1
         if logger is not None:
             logger.log_step(td)
@@ -205,7 +190,7 @@ def record_episode(
         success = success or bool(td["next", "success"].any())
         if bool(td["next", "done"].any()):
             break
-        td = td_next
+        td = step_mdp(td)
     if logger is not None and logger.in_episode:
         logger.end_episode(success)
     return {
@@ -254,12 +239,8 @@ def record(
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     methods = list(policies)
-    # entity-path segments: "tokens+layers" -> "tokens_layers"
-    prefixes: list[str | None] = (
-        [m.replace("+", "_") for m in methods] if len(methods) > 1 else [None]
-    )
+    prefixes = _prefixes(methods)
     rec = open_recording(None if spawn else out, spawn=spawn, methods=prefixes)
-    results: dict[str, dict[str, Any]] = {}
     try:
         envs = {m: make_record_env(task, p, max_steps=max_steps) for m, p in policies.items()}
         loggers = {
@@ -275,7 +256,6 @@ def record(
                     policies[m],
                     loggers[m],
                     seed=seed + i,
-                    max_steps=max_steps,
                     start_step=start_step,
                     keep=save_rollouts is not None,
                 )
@@ -372,8 +352,7 @@ def replay(
     rollouts = load_rollout(path)
     if out is None and not spawn:
         out = default_replay_out(path)
-    methods = list(rollouts)
-    prefixes: list[str | None] = methods if len(methods) > 1 else [None]
+    prefixes = _prefixes(list(rollouts))
     rec = open_recording(None if spawn else out, spawn=spawn, methods=prefixes)
     try:
         return {
