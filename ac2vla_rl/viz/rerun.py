@@ -724,8 +724,8 @@ class RerunLogger:
             return
         rec, pre = self.recording, self.prefix
 
-        def send(path: str, name: str, make: Any) -> None:
-            sub = [r for r in rows if name in r]
+        def send(path: str, name: str, make: Any, among: list[dict[str, Any]] = rows) -> None:
+            sub = [r for r in among if name in r]
             if not sub:
                 return
             indexes = [
@@ -798,12 +798,7 @@ class RerunLogger:
                         buffer=colors, format=[fmt] * len(s), draw_order=[order] * len(s)
                     )
 
-                rows_with = [r for r in images if name in r]
-                indexes = [
-                    rr.TimeColumn(tl, sequence=np.array([r[tl] for r in rows_with], np.int64))
-                    for tl in TIMELINES
-                ]
-                rec.send_columns(pre + path, indexes=indexes, columns=make_map(rows_with))
+                send(path, name, make_map, among=images)
         # -- gates
         layer_rows = [r for r in rows if "layers" in r]
         if layer_rows:
