@@ -43,6 +43,7 @@ from tensordict import TensorDict, TensorDictBase
 from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
 from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
 from ac2vla_rl.models.vla import DenseVLA
+from ac2vla_rl.policy.dense import load_dense_vla
 
 __all__ = [
     "BCDataset",
@@ -510,15 +511,12 @@ def train_bc(
 
 def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:
     """The model of a policy or trainer checkpoint (its own config; a different one raises)."""
-    saved = read_checkpoint(path, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict"))
-    saved_cfg = VLAConfig.from_dict(dict(saved["config"]))
-    if config is not None and config != saved_cfg:
+    model = load_dense_vla(path)
+    if config is not None and config != model.config:
         raise ValueError(
             f"cannot warm-start from {path!r}: its VLAConfig differs from the one given "
             "(pass config=None to take the checkpoint's)"
         )
-    model = DenseVLA(saved_cfg, embed_text=False)
-    model.load_state_dict(saved["state_dict"])
     return model
 
 

@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 import ac2vla_rl
 from ac2vla_rl.eval import make_eval_env
 from ac2vla_rl.models import measure_flops
-from ac2vla_rl.models.cache import vision_hash
+from ac2vla_rl.models.cache import vision_hash, vision_pool
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 KEEP = ("pixels", "proprio", "task_id", "prev_action", "action_delta", "step_count")
@@ -175,25 +175,20 @@ def main() -> None:
     # hash rates on real frames
     routed = pols["ac2 routed"].model
     teacher = routed.teacher
+
+    def hash_of(v_bar: torch.Tensor) -> torch.Tensor:  # the routed policy's calibrated hash
+        return vision_hash(v_bar, routed.hash_proj, routed.hash_center, routed.hash_scale)
+
     with torch.no_grad():
         px = torch.stack([f["pixels"] for f in frames])
-        v = teacher.encode_vision(px).mean(1)
-        h = vision_hash(v, routed.hash_proj, routed.hash_center, routed.hash_scale)
+        v = vision_pool(teacher.encode_vision(px))
+        h = hash_of(v)
         g = torch.Generator().manual_seed(0)
         noisy = v + 1e-3 * v.std() * torch.randn(v.shape, generator=g)
-        stable = (
-            (vision_hash(noisy, routed.hash_proj, routed.hash_center, routed.hash_scale) == h)
-            .float()
-            .mean()
-        )
+        stable = (hash_of(noisy) == h).float().mean()
         consecutive = (h[1:] == h[:-1]).float().mean()
         firsts = episode_firsts(args.task, list(range(args.seed + 100, args.seed + 140)))
-        hf = vision_hash(
-            teacher.encode_vision(firsts).mean(1),
-            routed.hash_proj,
-            routed.hash_center,
-            routed.hash_scale,
-        )
+        hf = hash_of(vision_pool(teacher.encode_vision(firsts)))
         pairs = ~torch.eye(hf.numel(), dtype=torch.bool)
         differ = (hf[:, None] != hf[None, :])[pairs].float().mean()
         apart = (h[20:] == h[:-20]).float().mean() if h.numel() > 20 else float("nan")

@@ -50,6 +50,7 @@ def test_evaluate_success_is_reproducible_from_the_seed():
     rb = evaluate_success(b, "Lift", episodes=2, seed=7, pixels=False, max_steps=3)
     evaluate_success(c, "Lift", episodes=2, seed=8, pixels=False, max_steps=3)
     # the Collector probes the policy once on its construction reset: keep the episodes' starts
+    assert len(a.first_obs) == 1 + 2
     a.first_obs, b.first_obs, c.first_obs = a.first_obs[-2:], b.first_obs[-2:], c.first_obs[-2:]
     assert all(torch.equal(x, y) for x, y in zip(a.first_obs, b.first_obs, strict=True))
     assert not torch.equal(a.first_obs[0], a.first_obs[1])  # episodes differ from each other
@@ -71,8 +72,13 @@ def test_evaluate_success_runs_a_dense_policy_on_pixels():
         text_dim=8,
     )
     policy = DenseVLAPolicy(config=cfg, seed=0)
-    res = evaluate_success(policy, "Lift", episodes=1, seed=0, image_size=32, max_steps=2)
-    assert res["lengths"] == [2] and res["episode_success"] == [False]
+    res = evaluate_success(policy, "Lift", episodes=2, seed=0, image_size=32, max_steps=2)
+    assert res["lengths"] == [2, 2] and res["episode_success"] == [False, False]
+    # the per-step means of the route keys: a dense step everywhere
+    n_text = int(policy.model.text.mask[0].sum())
+    assert res["flops_per_step"] == pytest.approx(policy.step_flops(n_text))
+    assert res["tokens_kept"] == cfg.n_vision and res["layers_run"] == cfg.n_layers
+    assert res["cache_hit_rate"] == 0.0 and res["cache_request_rate"] == 0.0
 
 
 def test_wilson_interval_matches_known_values():

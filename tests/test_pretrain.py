@@ -276,11 +276,36 @@ def test_task_weights_set_how_often_each_task_is_drawn():
         _frame_weights(data, [1, -1, 1, 1])
 
 
+def test_train_bc_draws_only_the_tasks_with_weight(monkeypatch):
+    drawn = []
+    get = BCDataset.get
+
+    def recording_get(self, indices):
+        drawn.append(self.frames["task_id"].reshape(-1)[indices])
+        return get(self, indices)
+
+    monkeypatch.setattr(BCDataset, "get", recording_get)
+    opts = BCOptions(steps=5, batch_size=8, progress=False, task_weights=[0, 1, 0, 0])
+    train_bc(CFG, demos(n_episodes=4), opts, instructions=["a"] * 4)
+    assert len(drawn) == 5 and bool((torch.cat(drawn) == 1).all())
+
+
 def test_bf16_autocast_training_lowers_the_loss_too():
     opts = BCOptions(
         steps=40, batch_size=8, lr=3e-3, warmup_steps=2, progress=False, log_every=1, amp=True
     )
-    result = train_bc(CFG, demos(), opts, instructions=["a"] * 4)
+    dtypes = set()
+
+    def hook(module, args, output):
+        if isinstance(module, torch.nn.Linear) and module.training:
+            dtypes.add(output.dtype)
+
+    handle = torch.nn.modules.module.register_module_forward_hook(hook)
+    try:
+        result = train_bc(CFG, demos(), opts, instructions=["a"] * 4)
+    finally:
+        handle.remove()
     losses = [h["loss"] for h in result.history]
     assert sum(losses[-10:]) / 10 < 0.8 * sum(losses[:10]) / 10
+    assert torch.bfloat16 in dtypes  # the training matmuls ran under bf16 autocast
     assert all(p.dtype == torch.float32 for p in result.model.parameters())

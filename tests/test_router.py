@@ -223,6 +223,13 @@ def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
         )
 
 
+def test_fastv_layer_is_checked_only_for_the_fastv_method():
+    shallow = tiny_teacher(n_layers=2)  # the default fastv_layer 2 does not fit two layers
+    assert RoutedVLAPolicy(shallow, mode="routed").model.fastv_layer == 2
+    with pytest.raises(ValueError, match="fastv_layer must be in"):
+        RoutedVLAPolicy(shallow, mode="tokens", method="fastv-style")
+
+
 def test_routed_policy_ensembles_like_the_dense_policy():
     teacher = tiny_teacher()
     dense = DenseVLAPolicy(teacher, seed=3, ensemble=True)

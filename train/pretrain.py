@@ -19,7 +19,9 @@ import torch
 from ac2vla_rl.bc import BCDataset, BCOptions, train_bc
 from ac2vla_rl.cli import parse_options
 from ac2vla_rl.models import VLAConfig
-from ac2vla_rl.policy import DenseVLAPolicy, add_vision_pool_stats
+from ac2vla_rl.models.cache import vision_pool_stats
+from ac2vla_rl.models.checkpoint import read_checkpoint
+from ac2vla_rl.policy import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, DenseVLAPolicy
 
 
 @dataclass
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     overrides = json.loads(args.model)
     if args.init_from is not None and not overrides:
         config = None  # the warm-start checkpoint's own config
-        chunk_len = DenseVLAPolicy.from_checkpoint(args.init_from).model.config.chunk_len
+        saved = read_checkpoint(args.init_from, CHECKPOINT_FORMAT, CHECKPOINT_VERSION)
+        chunk_len = VLAConfig.from_dict(dict(saved["config"])).chunk_len
     else:
         config = VLAConfig(text_encoder=args.text_encoder, **overrides)
         chunk_len = config.chunk_len
@@ -130,21 +133,26 @@ def main(argv: list[str] | None = None) -> None:
         eval_episodes=args.eval_episodes,
         device=args.device,
         init_from=args.init_from,
-        task_weights=None if args.task_weights is None else list(args.task_weights),
+        task_weights=args.task_weights,
         warmup_steps=args.warmup_steps,
         amp=args.amp,
     )
     result = train_bc(config, data, options)
 
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    DenseVLAPolicy(result.model).save_checkpoint(
-        args.out, metadata={"trained_steps": result.step, "bc_options": options.to_dict()}
-    )
     # the cache hash's calibration: pooled vision statistics over a seeded sample of frames
     gen = torch.Generator().manual_seed(args.seed)
     n = min(args.hash_frames, len(data))
-    sample = data.get(torch.randperm(len(data), generator=gen)[:n])["pixels"]
-    add_vision_pool_stats(args.out, sample)
+    sample = data.frames.get("pixels")[torch.randperm(len(data), generator=gen)[:n]]
+    mean, std = vision_pool_stats(result.model.encode_vision, sample.to(args.device))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    DenseVLAPolicy(result.model).save_checkpoint(
+        args.out,
+        metadata={
+            "trained_steps": result.step,
+            "bc_options": options.to_dict(),
+            "vision_pool_stats": {"mean": mean.cpu(), "std": std.cpu(), "frames": n},
+        },
+    )
     print(json.dumps({"out": args.out, "step": result.step, "last": result.history[-1:]}))
 
 

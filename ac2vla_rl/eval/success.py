@@ -80,18 +80,18 @@ def make_eval_env(
 
 
 def _route_stats(td: TensorDictBase) -> dict[str, float]:
-    """Per-episode means of the route keys a (dense or routed) policy wrote."""
+    """Per-episode sums over steps of the route keys a (dense or routed) policy wrote."""
     stats = {}
     keys = td.keys(include_nested=True)
     if ("route", "flops") in keys:
-        stats["flops_per_step"] = float(td["route", "flops"].double().mean())
+        stats["flops_per_step"] = float(td["route", "flops"].double().sum())
     if ("route", "cache_hit") in keys:
-        stats["cache_hit_rate"] = float(td["route", "cache_hit"].float().mean())
-        stats["cache_request_rate"] = float(td["route", "cache_request"].float().mean())
+        stats["cache_hit_rate"] = float(td["route", "cache_hit"].float().sum())
+        stats["cache_request_rate"] = float(td["route", "cache_request"].float().sum())
     if ("route", "token_mask") in keys:
-        stats["tokens_kept"] = float(td["route", "token_mask"].float().sum(-1).mean())
+        stats["tokens_kept"] = float(td["route", "token_mask"].float().sum())
     if ("route", "layer_mask") in keys:
-        stats["layers_run"] = float(td["route", "layer_mask"].float().sum(-1).mean())
+        stats["layers_run"] = float(td["route", "layer_mask"].float().sum())
     return stats
 
 
@@ -224,11 +224,9 @@ def evaluate_success(
         "max_steps": max_steps,
         "wall_s": time.perf_counter() - start,
     }
-    for name in sorted(set().union(*stats)):
-        # step-weighted over all episodes
+    for name in sorted(set().union(*stats)):  # per step, over all episodes' steps
         steps = sum(n for st, n in zip(stats, lengths, strict=True) if name in st)
-        total = sum(st[name] * n for st, n in zip(stats, lengths, strict=True) if name in st)
-        summary[name] = total / max(steps, 1)
+        summary[name] = sum(st[name] for st in stats if name in st) / max(steps, 1)
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

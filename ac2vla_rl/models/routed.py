@@ -245,7 +245,7 @@ class RoutedVLA(nn.Module):
         if cache_slots < 1:
             raise ValueError(f"cache_slots must be >= 1, got {cache_slots}")
         self.cache_slots = int(cache_slots)
-        if not 0 <= fastv_layer < L:
+        if method == "fastv-style" and not 0 <= fastv_layer < L:
             raise ValueError(f"fastv_layer must be in [0, {L - 1}], got {fastv_layer}")
         self.fastv_layer = int(fastv_layer)
         if method in ("ac2", "visual-only"):
