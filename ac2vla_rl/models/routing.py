@@ -1,0 +1,183 @@
+"""The routing options: one :class:`RoutingConfig` from the command line to the router checkpoint.
+
+A routed policy is the frozen teacher, a router (for the router methods) and these options: which
+method decides the gates, which of the three axes are on, and each axis's budget. The same
+dataclass is embedded in the scripts' options (``train/evaluate.py``, ``train/distill.py``,
+``python -m ac2vla_rl.viz record``), held by :class:`~ac2vla_rl.models.routed.RoutedVLA`, and
+saved in router checkpoints, so a router loads back with the options it was trained and
+evaluated with; explicit keyword arguments override the saved values.
+
+Examples:
+    >>> from ac2vla_rl.models.routing import RoutingConfig, parse_axes
+    >>> cfg = RoutingConfig(keep_ratio=0.3, tau_cache=0.5, method="visual-only")
+    >>> RoutingConfig.from_dict(cfg.to_dict()) == cfg
+    True
+    >>> cfg.replace(keep_ratio=0.6).keep_ratio, sorted(cfg.axes)
+    (0.6, ['cache', 'layers', 'tokens'])
+    >>> sorted(parse_axes("tokens+layers"))
+    ['layers', 'tokens']
+    >>> RoutingConfig(method="fastv")
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown method 'fastv'; accepted: ac2, fastv-style, static-layer-drop, visual-only, visual-similarity-cache
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from ac2vla_rl.models.config import dataclass_from_dict
+
+__all__ = ["AXES", "METHODS", "RoutingConfig", "parse_axes"]
+
+#: the three ways of saving compute
+AXES = ("cache", "tokens", "layers")
+#: routing methods and the axes each can decide
+METHODS: dict[str, tuple[str, ...]] = {
+    "ac2": AXES,
+    "visual-only": AXES,
+    "fastv-style": ("tokens",),
+    "visual-similarity-cache": ("cache",),
+    "static-layer-drop": ("layers",),
+}
+#: the methods whose gates come from a learned router
+ROUTER_METHODS = ("ac2", "visual-only")
+
+
+def parse_axes(mode: str | Sequence[str]) -> frozenset[str]:
+    """``"dense"`` (none), ``"routed"`` (all three), an axis name, ``"tokens+layers"``, or a list."""
+    if isinstance(mode, str):
+        if mode == "dense":
+            return frozenset()
+        if mode == "routed":
+            return frozenset(AXES)
+        parts = mode.split("+")
+    else:
+        parts = list(mode)
+    bad = [p for p in parts if p not in AXES]
+    if bad:
+        raise ValueError(
+            f"unknown mode {mode!r}: use 'dense', 'routed', one of {AXES} or a '+'-joined "
+            f"combination such as 'tokens+layers'"
+        )
+    return frozenset(parts)
+
+
+@dataclass
+class RoutingConfig:
+    """How a routed policy saves compute: the method, the axes and their budgets.
+
+    Checks that need the teacher (``num_layers_skipped``, ``fastv_layer`` and ``static_drop``
+    against its depth) run when :class:`~ac2vla_rl.models.routed.RoutedVLA` is built.
+    """
+
+    #: who decides the gates: "ac2" (the action-prior router), "visual-only" (the router without
+    #: its action-context inputs), "fastv-style", "visual-similarity-cache", "static-layer-drop"
+    method: str = field(
+        default="ac2",
+        metadata={
+            "help": "routing method: ac2, visual-only, fastv-style, visual-similarity-cache, "
+            "static-layer-drop"
+        },
+    )
+    #: the axes on: "routed" (cache, tokens, layers), "dense" (none), one axis, or "a+b"
+    mode: str = field(
+        default="routed",
+        metadata={"help": "axes on: routed (all three), dense, cache, tokens, layers, or a+b"},
+    )
+    #: vision tokens kept when pruning: a ratio in (0, 1] (0.4: the paper's max pruning 0.6), or
+    #: an int count (Python API)
+    keep_ratio: float = field(default=0.4, metadata={"help": "vision tokens kept when pruning"})
+    #: reuse request threshold: request when p_cache >= tau_cache (1.0 disables reuse)
+    tau_cache: float = field(
+        default=0.2, metadata={"help": "cache reuse request threshold (1.0 disables reuse)"}
+    )
+    #: BinGate threshold on the layer execution probabilities
+    layer_threshold: float = field(default=0.5, metadata={"help": "BinGate layer threshold"})
+    #: cap on layers skipped per step (None: no cap)
+    max_layers_skipped: int | None = field(
+        default=None, metadata={"help": "cap on layers skipped per step (none: no cap)"}
+    )
+    #: skip exactly this many layers per step, the least probable (overrides the threshold; the
+    #: static method's count)
+    num_layers_skipped: int | None = field(
+        default=None,
+        metadata={"help": "force this many layers skipped per step (none: the gates decide)"},
+    )
+    #: cache slots K per env (the env's CognitionCacheTransform(slots=K))
+    cache_slots: int = field(default=4, metadata={"help": "cognition-cache slots per env"})
+    #: fastv-style: full layers before ranking the vision tokens
+    fastv_layer: int = field(default=2, metadata={"help": "fastv-style: full layers first"})
+    #: static-layer-drop: the layers skipped (None: the num_layers_skipped (default L // 3)
+    #: layers just below the last)
+    static_drop: list[int] | None = field(
+        default=None, metadata={"help": "static-layer-drop: layers skipped (none: default)"}
+    )
+    #: visual-similarity-cache: sign bits of its vision-only hash
+    similarity_bits: int = field(
+        default=8, metadata={"help": "visual-similarity-cache: hash bits"}
+    )
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(
+                f"unknown method {self.method!r}; accepted: {', '.join(sorted(METHODS))}"
+            )
+        parse_axes(self.mode)
+        k = self.keep_ratio
+        if isinstance(k, bool) or not isinstance(k, int | float):
+            raise TypeError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k!r}")
+        if isinstance(k, float) and not 0.0 < k <= 1.0:
+            raise ValueError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k}")
+        if isinstance(k, int) and k < 1:
+            raise ValueError(f"keep_ratio as a token count must be >= 1, got {k}")
+        if not 0.0 <= self.tau_cache <= 1.0:
+            raise ValueError(f"tau_cache must be in [0, 1], got {self.tau_cache}")
+        if not 0.0 <= self.layer_threshold <= 1.0:
+            raise ValueError(f"layer_threshold must be in [0, 1], got {self.layer_threshold}")
+        for name in ("max_layers_skipped", "num_layers_skipped"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"{name} must be >= 0 or None, got {value}")
+        if self.cache_slots < 1:
+            raise ValueError(f"cache_slots must be >= 1, got {self.cache_slots}")
+        if self.fastv_layer < 0:
+            raise ValueError(f"fastv_layer must be >= 0, got {self.fastv_layer}")
+        if not 1 <= self.similarity_bits <= 62:
+            raise ValueError(f"similarity_bits must be in [1, 62], got {self.similarity_bits}")
+        if self.static_drop is not None:
+            self.static_drop = [int(i) for i in self.static_drop]
+
+    @property
+    def axes(self) -> frozenset[str]:
+        """The axes that are on and that the method can decide."""
+        return parse_axes(self.mode) & frozenset(METHODS[self.method])
+
+    @property
+    def uses_router(self) -> bool:
+        """True for the methods whose gates come from a learned router."""
+        return self.method in ROUTER_METHODS
+
+    def replace(self, **changes: Any) -> RoutingConfig:
+        """A copy with ``changes``; an unknown option raises ``TypeError`` naming the accepted
+        ones."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise TypeError(
+                f"unknown routing option(s) {', '.join(unknown)}; accepted: "
+                f"{', '.join(sorted(known))}"
+            )
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (stored in router checkpoints)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RoutingConfig:
+        """From :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        return dataclass_from_dict(cls, data)
