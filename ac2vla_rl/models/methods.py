@@ -1,0 +1,286 @@
+"""Routing methods: who supplies the gates of Algorithm 1, through one small interface.
+
+:meth:`~ac2vla_rl.models.routed.RoutedVLA.step` is Algorithm 1 alone; what differs between the
+AC² router and the baselines lives here, one :class:`GateSource` per method
+(:func:`gate_source` picks it by name):
+
+- :meth:`GateSource.key_norm`: the ``||Delta a||`` that goes into the cache key;
+- :meth:`GateSource.gates`: ``p_cache``, token keep scores and layer probabilities (each None
+  when the method has no such gate);
+- :meth:`GateSource.token_mask` and :meth:`GateSource.layer_mask`: the hard decisions for the
+  samples that run the backbone;
+- :meth:`GateSource.backbone`: ``z`` and the backbone's counted FLOPs for those samples (the
+  compacted, layer-gated backbone by default).
+
+The methods:
+
+- :class:`RouterGates` (``"ac2"``, ``"visual-only"``): the action-prior router's gates (its cue
+  built from the cache state), ``TopKMask`` and ``BinGate``;
+- :class:`FastVGates` (``"fastv-style"``): no router; after ``fastv_layer`` full layers keep the
+  vision tokens the cognition (last) token attends to most, for the remaining layers;
+- :class:`SimilarityCacheGates` (``"visual-similarity-cache"``): always request, with a key from
+  the pooled vision features alone (no action cue: the delta bin is always 0);
+- :class:`StaticDropGates` (``"static-layer-drop"``): the same layers skipped at every step.
+
+Examples:
+    >>> from ac2vla_rl.models.methods import gate_source
+    >>> type(gate_source("fastv-style")).__name__, gate_source("ac2").uses_router
+    ('FastVGates', True)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import torch
+
+from ac2vla_rl.models.backbone import Block
+from ac2vla_rl.models.cache import quantize_delta_norm
+from ac2vla_rl.models.compaction import compact, topk_mask
+from ac2vla_rl.models.flops import fastv_backbone_flops, gated_backbone_flops
+from ac2vla_rl.models.layer_skip import bin_gate
+from ac2vla_rl.models.rope import RopeAngles
+from ac2vla_rl.models.router import cache_cue
+
+if TYPE_CHECKING:
+    from ac2vla_rl.models.cache import CacheState
+    from ac2vla_rl.models.routed import CacheLookup, RoutedVLA
+
+__all__ = [
+    "BackboneOut",
+    "FastVGates",
+    "GateSource",
+    "Gates",
+    "RouterGates",
+    "SimilarityCacheGates",
+    "StaticDropGates",
+    "block_with_last_attention",
+    "fastv_keep",
+    "gate_source",
+]
+
+
+class Gates(NamedTuple):
+    """A step's gates (``B`` samples): ``p_cache`` ``[B, 1]``, ``token_scores`` ``[B, N_v]``,
+    ``layer_probs`` ``[B, L]``; None where the method has no such gate."""
+
+    p_cache: torch.Tensor | None = None
+    token_scores: torch.Tensor | None = None
+    layer_probs: torch.Tensor | None = None
+
+
+class BackboneOut(NamedTuple):
+    """The backbone's result for the samples that ran it: ``z`` ``[M, d]``, the backbone FLOPs
+    ``[M]`` (float64), and, for a method that decides its tokens inside the backbone, the keep
+    mask ``[M, N_v]`` and scores ``[M, N_v]`` it used (None otherwise)."""
+
+    z: torch.Tensor
+    flops: torch.Tensor
+    token_mask: torch.Tensor | None = None
+    token_scores: torch.Tensor | None = None
+
+
+class GateSource:
+    """One method's gates for :meth:`~ac2vla_rl.models.routed.RoutedVLA.step` (module
+    docstring). The defaults: no gates, no masks, the compacted layer-gated backbone."""
+
+    #: the gates come from the learned router (``RoutedVLA.router``)
+    uses_router = False
+
+    def key_norm(self, delta_norm: torch.Tensor) -> torch.Tensor:
+        """The ``||Delta a||`` ``[B, 1]`` in the cache key (the action context by default)."""
+        return delta_norm
+
+    def gates(
+        self,
+        routed: RoutedVLA,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        *,
+        prev_action: torch.Tensor,
+        step_count: torch.Tensor,
+        delta_norm: torch.Tensor,
+        lookup: CacheLookup | None,
+        cache: CacheState | None,
+    ) -> Gates:
+        """This step's gates for all ``B`` samples (none by default)."""
+        return Gates()
+
+    def token_mask(self, routed: RoutedVLA, scores: torch.Tensor | None) -> torch.Tensor | None:
+        """The keep mask ``[M, N_v]`` of the samples that run the backbone (None: all kept)."""
+        return None
+
+    def layer_mask(
+        self, routed: RoutedVLA, probs: torch.Tensor | None, n: int
+    ) -> torch.Tensor | None:
+        """The execution mask ``[n, L]`` of the ``n`` samples that run the backbone (None: all
+        layers)."""
+        return None
+
+    def backbone(
+        self,
+        routed: RoutedVLA,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        token_mask: torch.Tensor | None,
+        layer_mask: torch.Tensor | None,
+    ) -> BackboneOut:
+        """``z`` and FLOPs of the compacted (``token_mask``), layer-gated (``layer_mask``)
+        backbone."""
+        z, n_tok = routed.backbone_z(V, E, text_mask, proprio, token_mask, layer_mask)
+        runs = routed.config.n_layers if layer_mask is None else layer_mask.sum(-1)
+        return BackboneOut(z, gated_backbone_flops(routed.config, n_tok, runs))
+
+
+class RouterGates(GateSource):
+    """The action-prior router (``"ac2"``; ``"visual-only"`` is the same router without its
+    action-context inputs): gates from the router, ``TopKMask`` on its token scores and
+    ``BinGate`` on its layer probabilities."""
+
+    uses_router = True
+
+    def gates(self, routed, V, E, text_mask, *, prev_action, step_count, delta_norm, lookup, cache):
+        rc = routed.router_config
+        if lookup is None:  # no cache axis: the cue holds the delta bin alone
+            q = quantize_delta_norm(delta_norm.reshape(-1), rc.delta_bins, rc.delta_max_norm)
+            cue = cache_cue(q, rc.delta_bins, None, None, None, None, None)
+        else:
+            cue = cache_cue(
+                lookup.key[:, 0],
+                rc.delta_bins,
+                cache.valid,
+                cache.age,
+                cache.hits,
+                cache.requests,
+                lookup.hit,
+            )
+        axes = routed.axes
+        out = routed.router(
+            V,
+            E,
+            text_mask,
+            prev_action,
+            step_count,
+            cue,
+            cache="cache" in axes,
+            tokens="tokens" in axes,
+            layers="layers" in axes,
+        )
+        return Gates(out.p_cache, out.token_scores, out.layer_probs)
+
+    def token_mask(self, routed, scores):
+        return topk_mask(scores, routed.routing.keep_ratio)
+
+    def layer_mask(self, routed, probs, n):
+        r = routed.routing
+        return bin_gate(
+            probs, r.layer_threshold, max_skip=r.max_layers_skipped, num_skip=r.num_layers_skipped
+        )
+
+
+def block_with_last_attention(
+    block: Block, h: torch.Tensor, angles: RopeAngles, key_padding_mask: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One block's forward, also returning the last token's attention ``[B, S]`` (head mean).
+
+    The same computation as ``block(h, angles, mask)``; the attention weights come from
+    ``Attention(..., last_scores=True)``: one extra ``1 x S`` score row per head, not a second
+    pass.
+    """
+    a, scores = block.attn(block.ln1(h), angles, key_padding_mask, last_scores=True)
+    h = h + a
+    return h + block.mlp(block.ln2(h)), scores
+
+
+def fastv_keep(attention: torch.Tensor, n_vision: int, keep: float | int) -> torch.Tensor:
+    """FastV-style ranking: keep mask ``[B, n_vision]`` of the vision tokens the last token
+    attends to most (``attention`` ``[B, S]``, vision tokens first)."""
+    return topk_mask(attention[:, :n_vision], keep)
+
+
+class FastVGates(GateSource):
+    """FastV-style token pruning (no router): the tokens are chosen inside the backbone."""
+
+    def backbone(self, routed, V, E, text_mask, proprio, token_mask, layer_mask):
+        if "tokens" not in routed.axes:
+            return super().backbone(routed, V, E, text_mask, proprio, token_mask, layer_mask)
+        z, keep, scores = self.fastv_z(routed, V, E, text_mask, proprio)
+        k = keep.sum(-1)
+        n_text = text_mask.sum(-1) if text_mask is not None else torch.full_like(k, E.shape[1])
+        flops = fastv_backbone_flops(routed.config, n_text, k, routed.routing.fastv_layer)
+        return BackboneOut(z, flops, keep, scores)
+
+    @staticmethod
+    def fastv_z(
+        routed: RoutedVLA,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``fastv_layer`` full layers, rank by the last token's attention in the next layer,
+        then the rest on the kept vision tokens. Returns ``(z, keep mask, scores)``."""
+        t = routed.teacher
+        layer = routed.routing.fastv_layer
+        n_v = V.shape[1]
+        tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
+        b = tokens.shape[0]
+        angles = t.backbone.rope(positions, tokens.dtype)
+        if angles.cos.shape[0] != b:
+            angles = RopeAngles(angles.cos.expand(b, -1, -1, -1), angles.sin.expand(b, -1, -1, -1))
+        blocks = t.backbone.blocks
+        h = tokens
+        for block in blocks[:layer]:
+            h = block(h, angles, kpm)
+        h, attn = block_with_last_attention(blocks[layer], h, angles, kpm)
+        keep = fastv_keep(attn, n_v, routed.routing.keep_ratio)
+        rest = torch.ones(b, h.shape[1] - n_v, dtype=torch.bool, device=h.device)
+        packed = compact(h, torch.cat((keep, rest), dim=1))
+        idx = packed.index  # [B, S'] same count for all rows
+        h = packed.tokens
+        gather = idx[:, None, :, None].expand(-1, 1, -1, angles.cos.shape[-1])
+        angles = RopeAngles(angles.cos.gather(2, gather), angles.sin.gather(2, gather))
+        kpm = None if kpm is None else kpm.gather(1, idx)
+        for block in blocks[layer + 1 :]:
+            h = block(h, angles, kpm)
+        scores = attn[:, :n_v] / attn[:, :n_v].amax(-1, keepdim=True).clamp_min(1e-12)
+        return t.backbone.ln_f(h[:, -1]), keep, scores
+
+
+class SimilarityCacheGates(GateSource):
+    """The visual-similarity cache (no router): every step requests reuse, keyed on the pooled
+    vision features alone."""
+
+    def key_norm(self, delta_norm):
+        return torch.zeros(delta_norm.shape[0], 1, device=delta_norm.device)
+
+    def gates(self, routed, V, E, text_mask, *, prev_action, step_count, delta_norm, lookup, cache):
+        if "cache" not in routed.axes:
+            return Gates()
+        return Gates(p_cache=torch.ones(V.shape[0], 1, device=V.device))
+
+
+class StaticDropGates(GateSource):
+    """Static layer drop (no router): the same layers skipped at every step."""
+
+    def layer_mask(self, routed, probs, n):
+        return routed.static_layer_mask.expand(n, routed.config.n_layers)
+
+
+_SOURCES: dict[str, type[GateSource]] = {
+    "ac2": RouterGates,
+    "visual-only": RouterGates,
+    "fastv-style": FastVGates,
+    "visual-similarity-cache": SimilarityCacheGates,
+    "static-layer-drop": StaticDropGates,
+}
+
+
+def gate_source(method: str) -> GateSource:
+    """The :class:`GateSource` of a method of :data:`~ac2vla_rl.models.routing.METHODS`."""
+    if method not in _SOURCES:
+        raise ValueError(f"unknown method {method!r}; accepted: {', '.join(sorted(_SOURCES))}")
+    return _SOURCES[method]()
