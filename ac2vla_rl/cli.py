@@ -5,7 +5,8 @@ Each dataclass field becomes ``--field-name``; its help text is ``field(metadata
 ``T | None`` fields accept ``none``. A field whose type is itself a dataclass (a script embedding
 :class:`~ac2vla_rl.models.routing.RoutingConfig` or :class:`~ac2vla_rl.bc.BCOptions`) contributes
 its own fields' flags, under their own names, defaulting to the embedded default's values; the
-parsed values are put back into an instance of that dataclass. Two fields of one name are refused.
+parsed values are put back into an instance of that dataclass (``metadata={"skip": [...]}``
+leaves some of its fields out of the flags, at their default). Two flags of one name are refused.
 
 Examples:
     >>> from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ import typing
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-__all__ = ["options_parser", "parse_options"]
+__all__ = ["explicit_options", "options_given", "options_parser", "parse_options"]
 
 T = TypeVar("T")
 
@@ -80,16 +81,30 @@ def _add_flag(parser: argparse.ArgumentParser, name: str, kind: Any, default: An
     parser.add_argument(flag, type=kind, default=default, help=help_text)
 
 
+def _hints(cls: type) -> dict[str, Any]:
+    """The field types of ``cls``; an embedded dataclass is also resolved by its default's type
+    (a class defined where ``cls``'s module cannot see it)."""
+    local = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+            value = _default(f)
+            if dataclasses.is_dataclass(value) and not isinstance(value, type):
+                local[type(value).__name__] = type(value)
+    return typing.get_type_hints(cls, localns=local)
+
+
 def _fields(cls: type, default: Any = None) -> list[tuple[str, Any, Any, Any, str | None]]:
     """``(name, type, default, help, group)`` of every flag of ``cls``, nested ones flattened."""
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     out = []
     for f in dataclasses.fields(cls):
         value = getattr(default, f.name) if default is not None else _default(f)
         kind = hints[f.name]
         if dataclasses.is_dataclass(kind):
+            skip = set(f.metadata.get("skip", ()))
             for name, k, d, h, _ in _fields(kind, value):
-                out.append((name, k, d, h, f.name))
+                if name not in skip:
+                    out.append((name, k, d, h, f.name))
         else:
             out.append((f.name, kind, value, f.metadata.get("help"), None))
     return out
@@ -115,14 +130,50 @@ def options_parser(cls: type, description: str | None = None) -> argparse.Argume
 
 
 def _build(cls: type, values: dict[str, Any]) -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
         kind = hints[f.name]
-        kwargs[f.name] = _build(kind, values) if dataclasses.is_dataclass(kind) else values[f.name]
+        if dataclasses.is_dataclass(kind):
+            default = _default(f)
+            skip = set(f.metadata.get("skip", ()))
+            sub = {g.name: getattr(default, g.name) for g in dataclasses.fields(kind)}
+            sub.update({k: v for k, v in values.items() if k in sub and k not in skip})
+            kwargs[f.name] = _build(kind, sub)
+        else:
+            kwargs[f.name] = values[f.name]
     return cls(**kwargs)
 
 
 def parse_options(cls: type[T], argv: list[str] | None = None, description: str | None = None) -> T:
     """Parse ``argv`` (``sys.argv[1:]`` when ``None``) into an instance of the dataclass ``cls``."""
     return _build(cls, vars(options_parser(cls, description).parse_args(argv)))
+
+
+def options_given(cls: type, argv: list[str] | None = None) -> set[str]:
+    """The names of the fields of ``cls`` (nested ones included) whose flags ``argv`` sets
+    explicitly.
+
+    Examples:
+        >>> from dataclasses import dataclass, field
+        >>> from ac2vla_rl.cli import options_given
+        >>> @dataclass
+        ... class Options:
+        ...     steps: int = field(default=10, metadata={"help": "training steps"})
+        ...     lr: float = field(default=0.1, metadata={"help": "learning rate"})
+        >>> options_given(Options, ["--lr", "0.1"])
+        {'lr'}
+    """
+    parser = options_parser(cls)
+    for action in parser._actions:
+        if action.dest != "help":
+            action.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(argv)))
+
+
+def explicit_options(cls: type, argv: list[str] | None, part: Any) -> dict[str, Any]:
+    """The fields of ``part`` (an embedded options dataclass of ``cls``'s, as parsed) whose flags
+    ``argv`` sets explicitly, with their values: the overrides of options saved elsewhere (a
+    router checkpoint's routing options)."""
+    given = options_given(cls, argv)
+    return {f.name: getattr(part, f.name) for f in dataclasses.fields(part) if f.name in given}

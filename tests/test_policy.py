@@ -7,14 +7,12 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
+from ac2vla_rl.keys import GATE_KEYS, ROUTE_KEYS
 from ac2vla_rl.models import VLAConfig, dense_step_flops
-from ac2vla_rl.policy import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    GATE_KEYS,
-    ROUTE_KEYS,
-    DenseVLAPolicy,
-)
+from ac2vla_rl.models.checkpoint import KINDS
+from ac2vla_rl.policy import DenseVLAPolicy
+
+CHECKPOINT_FORMAT, CHECKPOINT_VERSION, _ = KINDS["teacher"]
 
 CFG = VLAConfig(
     image_size=16,
@@ -161,9 +159,10 @@ def test_corrupt_checkpoint_raises_value_error(tmp_path):
 
 
 def _edited(tmp_path, name, edit):
-    data = make_policy().checkpoint_dict()
-    edit(data)
     path = tmp_path / name
+    make_policy().save_checkpoint(path)
+    data = torch.load(path, weights_only=True)
+    edit(data)
     torch.save(data, path)
     return path
 

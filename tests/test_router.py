@@ -13,6 +13,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 
 from ac2vla_rl.models import Backbone, DenseVLA, VLAConfig
 from ac2vla_rl.models.cache import (
+    CacheState,
     cache_key,
     cache_lookup,
     cache_update,
@@ -23,8 +24,9 @@ from ac2vla_rl.models.cache import (
 from ac2vla_rl.models.compaction import compact, rope_align, soft_token_scale, topk_mask
 from ac2vla_rl.models.layer_skip import bin_gate, gated_residual, run_gated_blocks
 from ac2vla_rl.models.rope import default_positions
-from ac2vla_rl.models.routed import METHODS, CacheState, RoutedVLA, parse_axes
+from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, pool_vision
+from ac2vla_rl.models.routing import METHODS, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.transforms import ActionContextTransform
 
@@ -45,7 +47,8 @@ def obs(batch: int, seed: int = 0, **extra) -> TensorDict:
             "proprio": torch.randn(batch, 9, generator=g),
             "task_id": torch.randint(0, 4, (batch, 1), generator=g),
             "prev_action": torch.rand(batch, 7, generator=g) * 2 - 1,
-            "action_delta": torch.randn(batch, 7, generator=g) * 0.1,
+            "action_delta": (delta := torch.randn(batch, 7, generator=g) * 0.1),
+            "action_delta_norm": delta_proxy(delta),
             "step_count": torch.randint(0, 50, (batch, 1), generator=g),
         },
         [batch],
@@ -225,7 +228,7 @@ def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
 
 def test_fastv_layer_is_checked_only_for_the_fastv_method():
     shallow = tiny_teacher(n_layers=2)  # the default fastv_layer 2 does not fit two layers
-    assert RoutedVLAPolicy(shallow, mode="routed").model.fastv_layer == 2
+    assert RoutedVLAPolicy(shallow, mode="routed").routing.fastv_layer == 2
     with pytest.raises(ValueError, match="fastv_layer must be in"):
         RoutedVLAPolicy(shallow, mode="tokens", method="fastv-style")
 
@@ -244,7 +247,7 @@ def test_routed_policy_ensembles_like_the_dense_policy():
 
 def test_dense_mode_needs_no_action_context_and_writes_dense_gates():
     teacher = tiny_teacher()
-    td = obs(2).exclude("prev_action", "action_delta", "step_count")
+    td = obs(2).exclude("prev_action", "action_delta", "action_delta_norm", "step_count")
     out = RoutedVLAPolicy(teacher, mode="dense", seed=0)(td)
     assert out["route", "token_mask"].all() and out["route", "layer_mask"].all()
     assert not out["route", "cache_hit"].any()
@@ -599,3 +602,64 @@ def test_docstring_examples_run():
     ):
         result = doctest.testmod(mod)
         assert result.failed == 0 and result.attempted > 0, mod.__name__
+
+
+def test_router_checkpoint_restores_its_routing_options_and_arguments_override(tmp_path):
+    teacher = tiny_teacher()
+    path = tmp_path / "dense.pt"
+    DenseVLAPolicy(teacher).save_checkpoint(path)
+    saved = RoutedVLAPolicy(teacher, keep_ratio=0.3, tau_cache=0.5, method="visual-only")
+    saved.save_router(tmp_path / "r.pt")
+    back = RoutedVLAPolicy.from_checkpoint(path, tmp_path / "r.pt")
+    assert back.routing == saved.routing
+    assert (back.routing.keep_ratio, back.routing.tau_cache, back.routing.method) == (
+        0.3,
+        0.5,
+        "visual-only",
+    )
+    td = obs(2)
+    for name, value in CacheState.empty(2, 4, 32)._asdict().items():
+        td["cache", name] = value
+    assert back(td)["route", "token_mask"].sum(-1).tolist() == [30, 30]
+    over = RoutedVLAPolicy.from_checkpoint(path, tmp_path / "r.pt", keep_ratio=0.6)
+    assert over.routing.keep_ratio == 0.6 and over.routing.tau_cache == 0.5
+    assert over.routing.method == "visual-only"
+    with pytest.raises(TypeError, match="unknown routing option"):
+        RoutedVLAPolicy.from_checkpoint(path, tmp_path / "r.pt", keep_raito=0.6)
+
+
+def test_evaluate_flags_override_a_router_checkpoints_routing_options(tmp_path, monkeypatch):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "evaluate_script", Path(__file__).parents[1] / "train" / "evaluate.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "evaluate_script", script)
+    spec.loader.exec_module(script)
+    teacher = tiny_teacher()
+    path = tmp_path / "dense.pt"
+    DenseVLAPolicy(teacher).save_checkpoint(path)
+    RoutedVLAPolicy(teacher, keep_ratio=0.3, tau_cache=0.5).save_router(tmp_path / "r.pt")
+    built = {}
+
+    def fake_evaluate(policy, task, **kw):
+        built["routing"] = policy.routing
+        return {
+            "successes": 0,
+            "episodes": 0,
+            "success_rate": 0.0,
+            "ci95": (0.0, 0.0),
+            "mean_length": 0.0,
+            "wall_s": 0.0,
+        }
+
+    monkeypatch.setattr(script, "evaluate_success", fake_evaluate)
+    argv = ["--checkpoint", str(path), "--router", str(tmp_path / "r.pt"), "--tasks", "Lift"]
+    script.main([*argv, "--out-dir", str(tmp_path)])
+    assert (built["routing"].keep_ratio, built["routing"].tau_cache) == (0.3, 0.5)
+    assert built["routing"].mode == "routed"  # the saved mode, not the script's dense default
+    script.main([*argv, "--out-dir", str(tmp_path), "--keep-ratio", "0.6"])
+    assert (built["routing"].keep_ratio, built["routing"].tau_cache) == (0.6, 0.5)

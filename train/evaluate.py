@@ -16,9 +16,10 @@ from pathlib import Path
 import torch
 
 import ac2vla_rl
-from ac2vla_rl.cli import parse_options
+from ac2vla_rl.cli import explicit_options, parse_options
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, evaluate_success
+from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 
@@ -42,53 +43,40 @@ class EvaluateOptions:
         default=False, metadata={"help": "CogACT adaptive ensembling of overlapping chunks"}
     )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
-    mode: str = field(
-        default="dense",
-        metadata={
-            "help": "dense (DenseVLAPolicy) or a routed mode: routed, cache, tokens, layers, "
-            "or a '+' combination (RoutedVLAPolicy)"
-        },
-    )
-    method: str = field(
-        default="ac2",
-        metadata={
-            "help": "routing method: ac2, visual-only, fastv-style, visual-similarity-cache, "
-            "static-layer-drop"
-        },
-    )
     router: str | None = field(
         default=None, metadata={"help": "router checkpoint (none: an untrained router)"}
     )
-    keep_ratio: float = field(default=0.4, metadata={"help": "vision tokens kept when pruning"})
-    tau_cache: float = field(default=0.2, metadata={"help": "cache reuse request threshold"})
-    layers_skipped: int | None = field(
-        default=None,
-        metadata={"help": "force this many layers skipped per step (none: the router's gates)"},
+    routing: RoutingConfig = field(
+        default_factory=lambda: RoutingConfig(mode="dense"),
+        metadata={
+            "help": "routing options (--mode dense runs DenseVLAPolicy; any other mode, a "
+            "router or a method other than ac2 runs RoutedVLAPolicy)"
+        },
     )
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
-    routed = opts.mode != "dense" or opts.router is not None or opts.method != "ac2"
+    r = opts.routing
+    routed = r.mode != "dense" or opts.router is not None or r.method != "ac2"
     if routed:
+        # a router checkpoint brings its routing options; the flags given override them
         base = RoutedVLAPolicy.from_checkpoint(
             opts.checkpoint,
             opts.router,
-            mode=opts.mode,
-            method=opts.method,
-            keep_ratio=opts.keep_ratio,
-            tau_cache=opts.tau_cache,
-            num_layers_skipped=opts.layers_skipped,
+            r if opts.router is None else None,
             ensemble=opts.ensemble,
+            **explicit_options(EvaluateOptions, argv, r),
         )
+        r = base.routing
     else:
         base = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
     policy = BlindPolicy(base) if opts.blind else base
     image_size = base.config.image_size
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
     if routed:
-        tag += f"_{opts.method}_{opts.mode}"
+        tag += f"_{r.method}_{r.mode}"
     results = {}
     for task in opts.tasks:
         res = evaluate_success(

@@ -33,13 +33,18 @@ Examples:
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import torch
 import torch.nn.functional as F
 
-from ac2vla_rl.transforms.action_context import quantize_delta_norm
+from ac2vla_rl.keys import CACHE_FIELDS
 
 __all__ = [
     "HASH_MASK",
+    "CacheState",
+    "cache_layout",
+    "quantize_delta_norm",
     "cache_key",
     "cache_lookup",
     "cache_update",
@@ -56,9 +61,110 @@ HASH_MASK = (1 << 63) - 1
 _M1, _M2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 
 
+def cache_layout(slots: int, dim: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """The cache layout, defined once: each entry's per-env shape and dtype for ``slots`` slots
+    of ``dim``-sized features (:class:`CacheState`, the
+    :class:`~ac2vla_rl.transforms.CognitionCacheTransform` spec and the policies read it).
+
+    Examples:
+        >>> from ac2vla_rl.models.cache import cache_layout
+        >>> cache_layout(4, 8)["key"]
+        ((4, 2), torch.int64)
+    """
+    return {
+        "z": ((slots, dim), torch.float32),
+        "key": ((slots, 2), torch.int64),
+        "valid": ((slots,), torch.bool),
+        "age": ((slots,), torch.int64),
+        "hits": ((1,), torch.int64),
+        "requests": ((1,), torch.int64),
+    }
+
+
+class CacheState(NamedTuple):
+    """One batch of per-env caches: ``z`` ``[B, K, d]``, ``key`` ``[B, K, 2]``, ``valid``
+    ``[B, K]``, ``age`` ``[B, K]``, ``hits`` ``[B, 1]``, ``requests`` ``[B, 1]``
+    (:func:`cache_layout`; the :class:`~ac2vla_rl.transforms.CognitionCacheTransform` entries).
+
+    Examples:
+        >>> from ac2vla_rl.models.cache import CacheState
+        >>> CacheState.empty(2, slots=4, dim=8).z.shape
+        torch.Size([2, 4, 8])
+    """
+
+    z: torch.Tensor
+    key: torch.Tensor
+    valid: torch.Tensor
+    age: torch.Tensor
+    hits: torch.Tensor
+    requests: torch.Tensor
+
+    @classmethod
+    def empty(cls, batch: int, slots: int, dim: int, device: Any = None) -> CacheState:
+        """An empty cache for ``batch`` envs."""
+        layout = cache_layout(slots, dim)
+        return cls(
+            *(
+                torch.zeros(batch, *shape, dtype=dtype, device=device)
+                for shape, dtype in layout.values()
+            )
+        )
+
+
+assert CacheState._fields == CACHE_FIELDS == tuple(cache_layout(1, 1))
+
+
 def delta_proxy(action_delta: torch.Tensor) -> torch.Tensor:
-    """``DeltaProxy``: ``||Delta a_t||`` ``[..., 1]`` from ``action_delta`` ``[..., A]`` (a(t-1) - a(t-2))."""
-    return torch.linalg.vector_norm(action_delta.float(), dim=-1, keepdim=True)
+    """``DeltaProxy``: ``||Delta a_t||`` ``[..., 1]`` from ``action_delta`` ``[..., A]`` (a(t-1) - a(t-2)).
+
+    The one definition of the norm: :class:`~ac2vla_rl.transforms.ActionContextTransform` writes
+    it as ``action_delta_norm`` and the routed policy reads that entry. Floating inputs keep
+    their dtype; others are computed in float32.
+    """
+    if not action_delta.dtype.is_floating_point:
+        action_delta = action_delta.float()
+    return torch.linalg.vector_norm(action_delta, dim=-1, keepdim=True)
+
+
+def quantize_delta_norm(
+    norm: torch.Tensor,
+    num_bins: int = 8,
+    max_norm: float = 1.0,
+) -> torch.Tensor:
+    """Quantises ``action_delta_norm`` into ``num_bins`` uniform bins (the paper's Quant(||Δa||)).
+
+    Bin ``i`` covers ``[i * max_norm / num_bins, (i + 1) * max_norm / num_bins)``;
+    negative values fall in bin ``0``; values ``>= max_norm``, ``+inf`` and ``NaN``
+    fall in the last bin ``num_bins - 1``. The output has the shape of ``norm``
+    (``[..., 1]`` for an ``action_delta_norm`` entry), so it can be concatenated
+    into an integer cache key.
+
+    Args:
+        norm (torch.Tensor): non-negative norms (any floating or integer dtype).
+        num_bins (int, optional): number of bins, ``>= 1``. Defaults to ``8``.
+        max_norm (float, optional): upper edge of the last regular bin, ``> 0``.
+            For actions bounded in ``[-1, 1]^A`` the largest possible norm is
+            ``2 * sqrt(A)``. Defaults to ``1.0``.
+
+    Returns:
+        an ``int64`` tensor with values in ``[0, num_bins - 1]``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import quantize_delta_norm
+        >>> quantize_delta_norm(torch.tensor([0.0, 0.1, 0.5, 0.99, 1.0, 7.0]), num_bins=4, max_norm=1.0)
+        tensor([0, 0, 2, 3, 3, 3])
+    """
+    if num_bins < 1:
+        raise ValueError(f"num_bins must be >= 1, got {num_bins}.")
+    if not max_norm > 0:
+        raise ValueError(f"max_norm must be > 0, got {max_norm}.")
+    norm = torch.as_tensor(norm)
+    if not norm.dtype.is_floating_point:
+        norm = norm.to(torch.get_default_dtype())
+    norm = torch.nan_to_num(norm, nan=max_norm, posinf=max_norm, neginf=0.0)
+    scaled = norm.clamp(0.0, max_norm) * (num_bins / max_norm)
+    return scaled.floor().to(torch.int64).clamp_(0, num_bins - 1)
 
 
 def vision_pool(tokens: torch.Tensor) -> torch.Tensor:

@@ -1,15 +1,29 @@
 """Checkpoint files: atomic writes and loads with clear errors (``weights_only=True`` safe).
 
-A checkpoint is a plain dict ``{"format", "version", "config", "state_dict", ...}``: strings,
-numbers, dicts, lists and tensors only, so ``torch.load(path, weights_only=True)`` reads it.
+A checkpoint is a plain dict ``{"format", "version", "config", "state_dict", "metadata", ...}``:
+strings, numbers, dicts, lists and tensors only, so ``torch.load(path, weights_only=True)`` reads
+it. One pair writes and reads every kind the project keeps (:data:`KINDS`): the dense teacher,
+a router, and a trainer's resumable state (a trainer checkpoint of behaviour cloning is also a
+teacher checkpoint: same format, plus a ``"trainer"`` entry).
+
+- :func:`save_checkpoint` builds the dict (config as a plain dict, weights detached on the CPU)
+  and writes it with :func:`atomic_save`;
+- :func:`load_checkpoint` reads it back with :func:`read_checkpoint` (format, version and
+  required entries checked; every failure is a ``ValueError`` naming the file and the problem).
 
 Examples:
     >>> import tempfile, os, torch
-    >>> from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
+    >>> from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
     >>> path = os.path.join(tempfile.mkdtemp(), "x.pt")
-    >>> atomic_save({"format": "demo", "version": 1, "w": torch.ones(2)}, path)
-    >>> read_checkpoint(path, "demo", 1, required=("w",))["w"].tolist()
-    [1.0, 1.0]
+    >>> save_checkpoint(path, "teacher", config={"d_model": 2},
+    ...                 state_dict={"w": torch.ones(2)}, metadata={"steps": 3})
+    >>> data = load_checkpoint(path, "teacher")
+    >>> data["state_dict"]["w"].tolist(), data["metadata"]["steps"]
+    ([1.0, 1.0], 3)
+    >>> load_checkpoint(path, "router")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: '...x.pt' has format 'ac2vla_rl.dense_vla'; expected 'ac2vla_rl.router'
 """
 
 from __future__ import annotations
@@ -22,7 +36,60 @@ from typing import Any
 
 import torch
 
-__all__ = ["atomic_save", "read_checkpoint"]
+__all__ = ["KINDS", "atomic_save", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+
+#: checkpoint kinds: ``(format, version, entries required beyond config and state_dict)``
+KINDS: dict[str, tuple[str, int, tuple[str, ...]]] = {
+    "teacher": ("ac2vla_rl.dense_vla", 1, ()),
+    "router": ("ac2vla_rl.router", 1, ("teacher",)),
+    "bc_trainer": ("ac2vla_rl.dense_vla", 1, ("trainer", "metadata")),
+}
+
+
+def _kind(kind: str) -> tuple[str, int, tuple[str, ...]]:
+    if kind not in KINDS:
+        raise ValueError(f"unknown checkpoint kind {kind!r}; accepted: {', '.join(KINDS)}")
+    return KINDS[kind]
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    kind: str,
+    *,
+    config: dict[str, Any],
+    state_dict: dict[str, torch.Tensor],
+    metadata: dict[str, Any] | None = None,
+    **entries: Any,
+) -> None:
+    """Write a checkpoint of ``kind`` (:data:`KINDS`) atomically: format, version, ``config`` (a
+    plain dict), ``state_dict`` (detached, on the CPU), ``metadata`` and any further ``entries``
+    (plain data and tensors only)."""
+    fmt, version, required = _kind(kind)
+    missing = [k for k in required if k != "metadata" and k not in entries]
+    if missing:
+        raise ValueError(f"a {kind} checkpoint needs the entries: {', '.join(missing)}")
+    data = {
+        "format": fmt,
+        "version": version,
+        "config": dict(config),
+        "state_dict": {k: v.detach().cpu() for k, v in state_dict.items()},
+        "metadata": dict(metadata or {}),
+        **entries,
+    }
+    atomic_save(data, path)
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    kind: str,
+    map_location: str | torch.device | None = "cpu",
+) -> dict[str, Any]:
+    """Read a checkpoint of ``kind`` written by :func:`save_checkpoint` (see
+    :func:`read_checkpoint` for the errors)."""
+    fmt, version, required = _kind(kind)
+    return read_checkpoint(
+        path, fmt, version, ("config", "state_dict", *required), map_location=map_location
+    )
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> None:

@@ -9,6 +9,9 @@ Per sample, with ``S`` tokens, width ``d``, MLP ratio ``r``:
 - backbone layer: ``2 S d^2 (4 + 2 r)`` (qkv, output projection, MLP) ``+ 4 S^2 d`` (attention);
 - vision: ``2 N_v (3 p^2) d`` (patch convolution);
 - other: ``2 T_max d_text d`` (text projection of every slot) ``+ 2 P d`` (proprio projection);
+- routed step: the gated backbone (:func:`gated_backbone_flops`), FastV-style's two-stage
+  backbone (:func:`fastv_backbone_flops`), the cache key's hash (:func:`hash_flops`) and the
+  proprio token a cache hit does not build (:func:`proprio_token_flops`);
 - head (DiT width ``w``, ``L_h`` blocks, ``K`` DDIM steps, chunk ``C``): per pass
   ``2 C A w + L_h (2 C w^2 (4 + 2 r) + 4 C^2 w) + 2 C w A``, plus the conditioning
   ``2 d w`` (once), ``K * 4 w^2`` (timestep MLP, shared by the batch) and
@@ -26,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from ac2vla_rl.models.config import VLAConfig
@@ -34,9 +38,13 @@ __all__ = [
     "backbone_flops",
     "backbone_layer_flops",
     "dense_step_flops",
+    "fastv_backbone_flops",
+    "gated_backbone_flops",
+    "hash_flops",
     "head_flops",
     "measure_flops",
     "other_flops",
+    "proprio_token_flops",
     "vision_flops",
 ]
 
@@ -102,6 +110,41 @@ def dense_step_flops(
     }
     out["total"] = sum(out.values())
     return out
+
+
+# -- the routed step (RoutedVLA.step counts these per sample) --------------------------------
+def hash_flops(config: VLAConfig, bits: int) -> int:
+    """The cache key's vision hash: the projection of ``v_bar`` onto ``bits`` directions."""
+    return 2 * config.d_model * bits
+
+
+def proprio_token_flops(config: VLAConfig) -> int:
+    """The proprio token's projection (not built on a cache hit)."""
+    return 2 * config.proprio_dim * config.d_model
+
+
+def gated_backbone_flops(config: VLAConfig, n_tokens: torch.Tensor, layers_run) -> torch.Tensor:
+    """The compacted, layer-gated backbone per sample (float64 ``[B]``): ``layers_run`` layers
+    (``[B]`` or an int) on ``n_tokens`` ``[B]`` tokens each."""
+    per_layer = backbone_layer_flops(n_tokens.double(), config.d_model, config.mlp_ratio)
+    return per_layer * layers_run
+
+
+def fastv_backbone_flops(
+    config: VLAConfig, n_text: torch.Tensor, kept: torch.Tensor, fastv_layer: int
+) -> torch.Tensor:
+    """FastV-style backbone per sample (float64 ``[B]``): ``fastv_layer + 1`` full layers (the
+    last also computes the cognition token's ``1 x S`` score row), then the remaining layers on
+    the ``kept`` ``[B]`` vision tokens and the ``n_text`` ``[B]`` text, proprio and cognition
+    tokens."""
+    n_v, d, r = config.n_vision, config.d_model, config.mlp_ratio
+    s_full = n_v + n_text + 2
+    full = backbone_layer_flops(s_full.double(), d, r)
+    flops = (fastv_layer + 1) * full
+    flops += 2 * s_full.double() * d  # the extra attention-score row
+    rest = config.n_layers - 1 - fastv_layer
+    flops += rest * backbone_layer_flops((kept + s_full - n_v).double(), d, r)
+    return flops
 
 
 def measure_flops(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:

@@ -13,28 +13,26 @@
    (lines 12-16); write-back of ``z`` where requested and missed (lines 17-18);
 5. the DiT head on every sample's ``z`` (line 21).
 
-Methods (``method=``), all in this framework and on the same frozen backbone:
-
-- ``"ac2"``: the action-prior router (:class:`~ac2vla_rl.models.router.ActionPriorRouter`);
-- ``"visual-only"``: the same router without its action-context inputs;
-- ``"fastv-style"``: no router; after ``fastv_layer`` full layers, keep the vision tokens the
-  cognition (last) token attends to most, for the remaining layers;
-- ``"visual-similarity-cache"``: no router; always request, with a key from the pooled vision
-  features alone (a coarser hash, no action cue): reuse when the scene barely changed;
-- ``"static-layer-drop"``: no router; the same layers skipped at every step.
-
-Axes (``axes=``) switch cache reuse, token pruning and layer skipping on or off; an axis a method
-has no decision for stays off.
+The options (method, axes, budgets) are one :class:`~ac2vla_rl.models.routing.RoutingConfig`.
+Each method (``"ac2"``, ``"visual-only"``, ``"fastv-style"``, ``"visual-similarity-cache"``,
+``"static-layer-drop"``) supplies its gates through a
+:class:`~ac2vla_rl.models.methods.GateSource`, so the step below is Algorithm 1 alone. An axis a
+method has no decision for stays off. FLOPs are counted per sample with the formulas of
+:mod:`ac2vla_rl.models.flops`.
 
 Examples:
     >>> import torch
     >>> from ac2vla_rl.models import DenseVLA, VLAConfig
-    >>> from ac2vla_rl.models.routed import CacheState, RoutedVLA
-    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2)
-    >>> routed = RoutedVLA(DenseVLA(cfg), keep_ratio=0.4, num_layers_skipped=1)
+    >>> from ac2vla_rl.models.cache import CacheState
+    >>> from ac2vla_rl.models.routed import RoutedVLA
+    >>> from ac2vla_rl.models.routing import RoutingConfig
+    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2,
+    ...                 image_size=84)
+    >>> routed = RoutedVLA(DenseVLA(cfg), routing=RoutingConfig(keep_ratio=0.4,
+    ...                                                          num_layers_skipped=1))
     >>> out = routed.step(torch.zeros(2, 3, 84, 84, dtype=torch.uint8), torch.zeros(2, 9),
     ...                   torch.tensor([[0], [1]]), prev_action=torch.zeros(2, 7),
-    ...                   action_delta=torch.zeros(2, 7), step_count=torch.zeros(2, 1),
+    ...                   delta_norm=torch.zeros(2, 1), step_count=torch.zeros(2, 1),
     ...                   cache=CacheState.empty(2, slots=4, dim=32))
     >>> out.chunk.shape, out.token_mask.sum(-1).tolist(), out.layer_mask.sum(-1).tolist()
     (torch.Size([2, 16, 7]), [40, 40], [2, 2])
@@ -44,96 +42,46 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 
-from ac2vla_rl.models.backbone import Block
 from ac2vla_rl.models.cache import (
+    CacheState,
     cache_key,
     cache_lookup,
     cache_update,
-    delta_proxy,
     hash_projection,
     vision_pool,
     vision_pool_stats,
 )
-from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale, topk_mask
-from ac2vla_rl.models.flops import backbone_layer_flops, head_flops, other_flops, vision_flops
-from ac2vla_rl.models.layer_skip import bin_gate, run_gated_blocks
-from ac2vla_rl.models.rope import RopeAngles
-from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, cache_cue
+from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale
+from ac2vla_rl.models.flops import (
+    hash_flops,
+    head_flops,
+    other_flops,
+    proprio_token_flops,
+    vision_flops,
+)
+from ac2vla_rl.models.layer_skip import run_gated_blocks
+from ac2vla_rl.models.methods import gate_source
+from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
+from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.vla import DenseVLA
-from ac2vla_rl.transforms.action_context import quantize_delta_norm
 
-__all__ = [
-    "AXES",
-    "METHODS",
-    "CacheState",
-    "RoutedStep",
-    "RoutedVLA",
-    "block_with_last_attention",
-    "fastv_keep",
-    "parse_axes",
-]
-
-#: the three ways of saving compute
-AXES = ("cache", "tokens", "layers")
-#: routing methods and the axes each can decide
-METHODS: dict[str, tuple[str, ...]] = {
-    "ac2": AXES,
-    "visual-only": AXES,
-    "fastv-style": ("tokens",),
-    "visual-similarity-cache": ("cache",),
-    "static-layer-drop": ("layers",),
-}
+__all__ = ["CacheLookup", "RoutedStep", "RoutedVLA"]
 
 
-def parse_axes(mode: str | Sequence[str]) -> frozenset[str]:
-    """``"dense"`` (none), ``"routed"`` (all three), an axis name, ``"tokens+layers"``, or a list."""
-    if isinstance(mode, str):
-        if mode == "dense":
-            return frozenset()
-        if mode == "routed":
-            return frozenset(AXES)
-        parts = mode.split("+")
-    else:
-        parts = list(mode)
-    bad = [p for p in parts if p not in AXES]
-    if bad:
-        raise ValueError(
-            f"unknown mode {mode!r}: use 'dense', 'routed', one of {AXES} or a '+'-joined "
-            f"combination such as 'tokens+layers'"
-        )
-    return frozenset(parts)
+class CacheLookup(NamedTuple):
+    """The cache key and lookup of a step (``B`` envs): ``key`` int64 ``[B, 2]``, ``hit`` bool
+    ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit) and
+    ``slot`` ``[B]`` (its slot)."""
 
-
-class CacheState(NamedTuple):
-    """One batch of per-env caches: ``z`` ``[B, K, d]``, ``key`` ``[B, K, 2]``, ``valid``
-    ``[B, K]``, ``age`` ``[B, K]``, ``hits`` ``[B, 1]``, ``requests`` ``[B, 1]`` (the
-    :class:`~ac2vla_rl.transforms.CognitionCacheTransform` entries)."""
-
-    z: torch.Tensor
     key: torch.Tensor
-    valid: torch.Tensor
-    age: torch.Tensor
-    hits: torch.Tensor
-    requests: torch.Tensor
-
-    @classmethod
-    def empty(cls, batch: int, slots: int, dim: int, device: Any = None) -> CacheState:
-        """An empty cache for ``batch`` envs."""
-        zl = torch.zeros
-        return cls(
-            zl(batch, slots, dim, device=device),
-            zl(batch, slots, 2, dtype=torch.long, device=device),
-            zl(batch, slots, dtype=torch.bool, device=device),
-            zl(batch, slots, dtype=torch.long, device=device),
-            zl(batch, 1, dtype=torch.long, device=device),
-            zl(batch, 1, dtype=torch.long, device=device),
-        )
+    hit: torch.Tensor
+    z: torch.Tensor
+    slot: torch.Tensor
 
 
 class RoutedStep(NamedTuple):
@@ -158,25 +106,26 @@ class RoutedStep(NamedTuple):
     flops: torch.Tensor
     cache: CacheState | None
 
-
-def block_with_last_attention(
-    block: Block, h: torch.Tensor, angles: RopeAngles, key_padding_mask: torch.Tensor | None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One block's forward, also returning the last token's attention ``[B, S]`` (head mean).
-
-    The same computation as ``block(h, angles, mask)``; the attention weights come from
-    ``Attention(..., last_scores=True)``: one extra ``1 x S`` score row per head, not a second
-    pass.
-    """
-    a, scores = block.attn(block.ln1(h), angles, key_padding_mask, last_scores=True)
-    h = h + a
-    return h + block.mlp(block.ln2(h)), scores
-
-
-def fastv_keep(attention: torch.Tensor, n_vision: int, keep: float | int) -> torch.Tensor:
-    """FastV-style ranking: keep mask ``[B, n_vision]`` of the vision tokens the last token
-    attends to most (``attention`` ``[B, S]``, vision tokens first)."""
-    return topk_mask(attention[:, :n_vision], keep)
+    @classmethod
+    def dense(
+        cls, chunk: torch.Tensor, z: torch.Tensor, flops: torch.Tensor, n_vision: int, n_layers: int
+    ) -> RoutedStep:
+        """A dense step's record: everything kept, nothing requested (``flops`` ``[B, 1]``)."""
+        b, dev = chunk.shape[0], chunk.device
+        ones, zeros = torch.ones, torch.zeros
+        return cls(
+            chunk=chunk,
+            z=z,
+            p_cache=zeros(b, 1, device=dev),
+            token_scores=ones(b, n_vision, device=dev),
+            layer_probs=ones(b, n_layers, device=dev),
+            request=zeros(b, 1, dtype=torch.bool, device=dev),
+            hit=zeros(b, 1, dtype=torch.bool, device=dev),
+            token_mask=ones(b, n_vision, dtype=torch.bool, device=dev),
+            layer_mask=ones(b, n_layers, dtype=torch.bool, device=dev),
+            flops=flops,
+            cache=None,
+        )
 
 
 class RoutedVLA(nn.Module):
@@ -185,81 +134,54 @@ class RoutedVLA(nn.Module):
     Args:
         teacher: the dense :class:`DenseVLA` (frozen here: ``requires_grad_(False)``).
         router: the router for ``"ac2"`` / ``"visual-only"`` (a new untrained one of
-            ``router_config`` when None); unused by the other methods.
+            ``router_config`` when None); not used (and not kept) by the other methods.
+        routing: the routing options (:class:`~ac2vla_rl.models.routing.RoutingConfig`; its
+            defaults when None).
 
     Keyword Args:
-        method: one of :data:`METHODS`.
-        axes: ``"routed"`` (all), ``"dense"`` (none), an axis or ``"a+b"`` (:func:`parse_axes`).
-        keep_ratio: vision tokens kept (ratio in ``(0, 1]`` or a count) when pruning.
-        tau_cache: reuse request threshold (``p_cache >= tau_cache``; 1.0 disables reuse).
-        layer_threshold: ``BinGate`` threshold.
-        max_layers_skipped: cap on layers skipped per step (None: no cap).
-        num_layers_skipped: force exactly this many skipped (the least probable; a budget for an
-            untrained router, and the static method's count). Overrides the threshold.
-        cache_slots: slots ``K`` per env.
-        fastv_layer: full layers before FastV-style pruning.
-        static_drop: layers the static method skips (default: the ``num_layers_skipped``
-            (default ``L // 3``) layers just below the last one).
-        similarity_bits: hash bits of the visual-similarity cache.
-        router_config: for a new router.
+        router_config: the :class:`~ac2vla_rl.models.router.RouterConfig` of a new router.
+        **overrides: :class:`RoutingConfig` fields that replace ``routing``'s (``keep_ratio=``,
+            ``method=``, ...).
+
+    Raises:
+        ValueError: options that do not fit this teacher (``num_layers_skipped``,
+            ``fastv_layer`` or ``static_drop`` beyond its depth, a keep count beyond its vision
+            tokens), or a router with action-context inputs for ``"visual-only"``.
     """
 
     def __init__(
         self,
         teacher: DenseVLA,
         router: ActionPriorRouter | None = None,
+        routing: RoutingConfig | None = None,
         *,
-        method: str = "ac2",
-        axes: str | Sequence[str] = "routed",
-        keep_ratio: float | int = 0.4,
-        tau_cache: float = 0.2,
-        layer_threshold: float = 0.5,
-        max_layers_skipped: int | None = None,
-        num_layers_skipped: int | None = None,
-        cache_slots: int = 4,
-        fastv_layer: int = 2,
-        static_drop: Sequence[int] | None = None,
-        similarity_bits: int = 8,
         router_config: RouterConfig | None = None,
+        **overrides: Any,
     ):
         super().__init__()
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+        routing = (routing or RoutingConfig()).replace(**overrides)
         cfg = teacher.config
         self.teacher = teacher.requires_grad_(False).eval()
-        self.method = method
-        self.axes = parse_axes(axes) & frozenset(METHODS[method])
-        keep_count(cfg.n_vision, keep_ratio)  # validates
-        self.keep_ratio = keep_ratio
-        if not 0.0 <= tau_cache <= 1.0:
-            raise ValueError(f"tau_cache must be in [0, 1], got {tau_cache}")
-        self.tau_cache = float(tau_cache)
-        self.layer_threshold = float(layer_threshold)
-        self.max_layers_skipped = max_layers_skipped
-        L = cfg.n_layers
-        if num_layers_skipped is not None and not 0 <= num_layers_skipped < L:
-            raise ValueError(
-                f"num_layers_skipped must be in [0, {L - 1}], got {num_layers_skipped}"
-            )
-        self.num_layers_skipped = num_layers_skipped
-        if cache_slots < 1:
-            raise ValueError(f"cache_slots must be >= 1, got {cache_slots}")
-        self.cache_slots = int(cache_slots)
-        if method == "fastv-style" and not 0 <= fastv_layer < L:
-            raise ValueError(f"fastv_layer must be in [0, {L - 1}], got {fastv_layer}")
-        self.fastv_layer = int(fastv_layer)
-        if method in ("ac2", "visual-only"):
+        self.routing = routing
+        self.source = gate_source(routing.method)
+        self.axes = routing.axes
+        self._check(routing, cfg)
+        if self.source.uses_router:
             if router is None:
                 rc = router_config or RouterConfig()
-                if method == "visual-only":
+                if routing.method == "visual-only":
                     rc = RouterConfig.from_dict({**rc.to_dict(), "action_context": False})
                 router = ActionPriorRouter(cfg, rc)
-            if method == "visual-only" and router.config.action_context:
+            if routing.method == "visual-only" and router.config.action_context:
                 raise ValueError("method 'visual-only' needs a router with action_context=False")
+        else:
+            router = None
         self.router = router
         rc = router.config if router is not None else (router_config or RouterConfig())
         self.router_config = rc
-        bits = similarity_bits if method == "visual-similarity-cache" else rc.hash_bits
+        bits = (
+            routing.similarity_bits if routing.method == "visual-similarity-cache" else rc.hash_bits
+        )
         self.register_buffer("hash_proj", hash_projection(cfg.d_model, bits, rc.hash_seed))
         # the hash's normalisation; set from typical scenes by calibrate_hash (until then: the
         # mean of the position embeddings and the patch bias, the constant part of v_bar)
@@ -268,21 +190,44 @@ class RoutedVLA(nn.Module):
         self.register_buffer("hash_center", center.detach().clone())
         self.register_buffer("hash_scale", torch.ones(cfg.d_model))
         self.hash_calibrated = False
+        L = cfg.n_layers
+        static_drop = routing.static_drop
         if static_drop is None:
-            n = num_layers_skipped if num_layers_skipped is not None else L // 3
+            n = routing.num_layers_skipped if routing.num_layers_skipped is not None else L // 3
             static_drop = list(range(L - 1 - n, L - 1))
         mask = torch.ones(L, dtype=torch.bool)
-        for layer in static_drop:
-            if not 0 <= layer < L:
-                raise ValueError(f"static_drop layer {layer} out of range [0, {L - 1}]")
-            mask[layer] = False
+        mask[static_drop] = False
         self.register_buffer("static_layer_mask", mask, persistent=False)
         self._fixed_flops_cache: dict[int | None, float] = {}
+
+    @staticmethod
+    def _check(routing: RoutingConfig, cfg) -> None:
+        """The options that depend on the teacher."""
+        L = cfg.n_layers
+        keep_count(cfg.n_vision, routing.keep_ratio)  # validates
+        n = routing.num_layers_skipped
+        if n is not None and not 0 <= n < L:
+            raise ValueError(f"num_layers_skipped must be in [0, {L - 1}], got {n}")
+        if routing.method == "fastv-style" and not 0 <= routing.fastv_layer < L:
+            raise ValueError(f"fastv_layer must be in [0, {L - 1}], got {routing.fastv_layer}")
+        for layer in routing.static_drop or ():
+            if not 0 <= layer < L:
+                raise ValueError(f"static_drop layer {layer} out of range [0, {L - 1}]")
 
     @property
     def config(self):
         """The teacher's :class:`VLAConfig`."""
         return self.teacher.config
+
+    @property
+    def method(self) -> str:
+        """The routing method's name."""
+        return self.routing.method
+
+    @property
+    def cache_slots(self) -> int:
+        """Cache slots ``K`` per env."""
+        return self.routing.cache_slots
 
     @torch.no_grad()
     def calibrate_hash(
@@ -313,7 +258,7 @@ class RoutedVLA(nn.Module):
             cfg = self.config
             total = vision_flops(cfg) + other_flops(cfg) + head_flops(cfg, 1, ddim_steps)
             if "cache" in self.axes:
-                total += 2 * cfg.d_model * self.hash_proj.shape[1]
+                total += hash_flops(cfg, self.hash_proj.shape[1])
             if self.router is not None and self.axes:
                 total += self.router.flops(
                     cache="cache" in self.axes,
@@ -323,44 +268,23 @@ class RoutedVLA(nn.Module):
             self._fixed_flops_cache[ddim_steps] = float(total)
         return self._fixed_flops_cache[ddim_steps]
 
-    # -- gates ----------------------------------------------------------------------------
-    def _key_and_cue(self, V, action_delta, cache: CacheState | None, use_cache: bool):
-        """The cache key (None when the cache axis is off), the router's cue and the probe."""
+    # -- Algorithm 1's parts ------------------------------------------------------------
+    def lookup(self, V: torch.Tensor, key_norm: torch.Tensor, cache: CacheState) -> CacheLookup:
+        """Lines 7-9: ``v_bar = MeanPool(V)``, ``k = (Quant(||Delta a||), Hash(v_bar))`` and
+        ``C.Get(k)`` in each env's cache."""
         rc = self.router_config
-        if self.method == "visual-similarity-cache":
-            norm = torch.zeros(V.shape[0], 1, device=V.device)
-        else:
-            norm = delta_proxy(action_delta)
-        if not use_cache:
-            q = quantize_delta_norm(norm.reshape(-1), rc.delta_bins, rc.delta_max_norm)
-            return None, cache_cue(q, rc.delta_bins, None, None, None, None, None), None, None, None
-        v_bar = vision_pool(V)
         key = cache_key(
-            norm,
-            v_bar,
+            key_norm,
+            vision_pool(V),
             self.hash_proj,
             num_bins=rc.delta_bins,
             max_norm=rc.delta_max_norm,
             center=self.hash_center,
             scale=self.hash_scale,
         )
-        hit, z_hit, slot = (None, None, None)
-        if cache is not None:
-            hit, z_hit, slot = cache_lookup(cache.z, cache.key, cache.valid, key)
-        if self.router is None:  # the visual-similarity cache has no router to feed
-            return key, None, hit, z_hit, slot
-        cue = cache_cue(
-            key[:, 0],
-            rc.delta_bins,
-            None if cache is None else cache.valid,
-            None if cache is None else cache.age,
-            None if cache is None else cache.hits,
-            None if cache is None else cache.requests,
-            hit,
-        )
-        return key, cue, hit, z_hit, slot
+        hit, z, slot = cache_lookup(cache.z, cache.key, cache.valid, key)
+        return CacheLookup(key, hit, z, slot)
 
-    # -- the backbone -------------------------------------------------------------------
     def backbone_z(
         self,
         V: torch.Tensor,
@@ -370,8 +294,8 @@ class RoutedVLA(nn.Module):
         token_mask: torch.Tensor | None,
         layer_mask: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Compacted (``token_mask``), layer-gated (``layer_mask``) backbone; returns ``z`` and
-        the tokens in the sequence per sample ``[B]`` (for FLOPs)."""
+        """Lines 12-16: ``Compact`` and ``RoPEAlign`` (``token_mask``), the layer-gated backbone
+        (``layer_mask``); returns ``z`` and the tokens in the sequence per sample ``[B]``."""
         t = self.teacher
         n_text = E.shape[1]
         if token_mask is not None:
@@ -390,40 +314,6 @@ class RoutedVLA(nn.Module):
         if kpm is not None:
             n_tok = kpm.sum(-1)
         return t.backbone.ln_f(h[:, -1]), n_tok
-
-    def fastv_z(
-        self,
-        V: torch.Tensor,
-        E: torch.Tensor,
-        text_mask: torch.Tensor | None,
-        proprio: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """FastV-style: ``fastv_layer`` full layers, rank by the last token's attention in the
-        next layer, then the rest on the kept vision tokens. Returns ``(z, keep mask, scores)``."""
-        t = self.teacher
-        n_v = V.shape[1]
-        tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        b = tokens.shape[0]
-        angles = t.backbone.rope(positions, tokens.dtype)
-        if angles.cos.shape[0] != b:
-            angles = RopeAngles(angles.cos.expand(b, -1, -1, -1), angles.sin.expand(b, -1, -1, -1))
-        blocks = t.backbone.blocks
-        h = tokens
-        for block in blocks[: self.fastv_layer]:
-            h = block(h, angles, kpm)
-        h, attn = block_with_last_attention(blocks[self.fastv_layer], h, angles, kpm)
-        keep = fastv_keep(attn, n_v, self.keep_ratio)
-        rest = torch.ones(b, h.shape[1] - n_v, dtype=torch.bool, device=h.device)
-        packed = compact(h, torch.cat((keep, rest), dim=1))
-        idx = packed.index  # [B, S'] same count for all rows
-        h = packed.tokens
-        gather = idx[:, None, :, None].expand(-1, 1, -1, angles.cos.shape[-1])
-        angles = RopeAngles(angles.cos.gather(2, gather), angles.sin.gather(2, gather))
-        kpm = None if kpm is None else kpm.gather(1, idx)
-        for block in blocks[self.fastv_layer + 1 :]:
-            h = block(h, angles, kpm)
-        scores = attn[:, :n_v] / attn[:, :n_v].amax(-1, keepdim=True).clamp_min(1e-12)
-        return t.backbone.ln_f(h[:, -1]), keep, scores
 
     def soft_z(
         self,
@@ -455,130 +345,93 @@ class RoutedVLA(nn.Module):
         task_id: torch.Tensor,
         *,
         prev_action: torch.Tensor,
-        action_delta: torch.Tensor,
+        delta_norm: torch.Tensor,
         step_count: torch.Tensor,
         cache: CacheState | None = None,
         generator: torch.Generator | None = None,
         ddim_steps: int | None = None,
     ) -> RoutedStep:
-        """Algorithm 1 for a batch of envs (see the module docstring); ``cache`` is required when
-        the cache axis is on."""
-        t, cfg = self.teacher, self.config
-        b, n_v, L = pixels.shape[0], cfg.n_vision, cfg.n_layers
-        dev = pixels.device
-        use_cache = "cache" in self.axes
-        use_tokens = "tokens" in self.axes
-        use_layers = "layers" in self.axes
-        if use_cache and cache is None:
+        """Algorithm 1 for a batch of envs (see the module docstring); ``delta_norm`` ``[B, 1]``
+        is ``||Delta a||`` (``action_delta_norm``); ``cache`` is required when the cache axis is
+        on."""
+        t, cfg, source, axes = self.teacher, self.config, self.source, self.axes
+        b, n_v, L, dev = pixels.shape[0], cfg.n_vision, cfg.n_layers, pixels.device
+        if "cache" in axes and cache is None:
             raise ValueError(
                 "the cache axis is on but no cache state was given: add "
                 "CognitionCacheTransform(slots, feature_dim) to the env"
             )
+        # lines 1-3: vision tokens, instruction tokens
         V = t.encode_vision(pixels)
         E, text_mask = t.embed_text(task_id)
         flops = torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64)
-
-        key = cue = hit = z_hit = slot = None
-        if use_cache or (self.router is not None and self.axes):
-            key, cue, hit, z_hit, slot = self._key_and_cue(V, action_delta, cache, use_cache)
-        p_cache = token_scores = layer_probs = None
-        if self.router is not None and self.axes:
-            out = self.router(
+        # lines 4-9: the cache key and lookup, then the gates (the probe is in the router's cue)
+        look = self.lookup(V, source.key_norm(delta_norm), cache) if "cache" in axes else None
+        gates = (
+            source.gates(
+                self,
                 V,
                 E,
                 text_mask,
-                prev_action,
-                step_count,
-                cue,
-                cache=use_cache,
-                tokens=use_tokens,
-                layers=use_layers,
+                prev_action=prev_action,
+                step_count=step_count,
+                delta_norm=delta_norm,
+                lookup=look,
+                cache=cache,
             )
-            p_cache, token_scores, layer_probs = out.p_cache, out.token_scores, out.layer_probs
-        if use_cache and p_cache is None:  # visual-similarity cache: always request
-            p_cache = torch.ones(b, 1, device=dev)
-
+            if axes
+            else None
+        )
+        # lines 6-11: request when p_cache >= tau_cache (tau_cache = 1.0 disables reuse); a hit
+        # reuses the cached z
         request = torch.zeros(b, dtype=torch.bool, device=dev)
-        if use_cache and self.tau_cache < 1.0:  # DESIGN.md: tau_cache = 1.0 disables reuse
-            request = p_cache.reshape(-1) >= self.tau_cache
-            hit = hit & request
-        else:
-            hit = torch.zeros(b, dtype=torch.bool, device=dev)
-
+        hit = torch.zeros(b, dtype=torch.bool, device=dev)
+        if look is not None and self.routing.tau_cache < 1.0:
+            request = gates.p_cache.reshape(-1) >= self.routing.tau_cache
+            hit = look.hit & request
+        # lines 12-16, for the samples without a hit only: TopKMask, BinGate, the compacted
+        # layer-gated backbone
+        token_scores = None if gates is None else gates.token_scores
         token_mask = torch.ones(b, n_v, dtype=torch.bool, device=dev)
         layer_mask = torch.ones(b, L, dtype=torch.bool, device=dev)
         z = torch.zeros(b, cfg.d_model, device=dev, dtype=V.dtype)
         miss = (~hit).nonzero().reshape(-1)
         if miss.numel():
-            Vm, Em = V[miss], E[miss]
-            mm = None if text_mask is None else text_mask[miss]
-            pm = proprio[miss]
             tmask = lmask = None
-            if use_tokens and self.method != "fastv-style":
-                tmask = topk_mask(token_scores[miss], self.keep_ratio)
-            if use_layers:
-                if self.method == "static-layer-drop":
-                    lmask = self.static_layer_mask.expand(miss.numel(), L)
-                else:
-                    lmask = bin_gate(
-                        layer_probs[miss],
-                        self.layer_threshold,
-                        max_skip=self.max_layers_skipped,
-                        num_skip=self.num_layers_skipped,
-                    )
-            if self.method == "fastv-style" and use_tokens:
-                zm, tmask, scores = self.fastv_z(Vm, Em, mm, pm)
-                token_scores = torch.ones(b, n_v, device=dev)
-                token_scores[miss] = scores
-                k = tmask.sum(-1)
-                n_txt = mm.sum(-1) if mm is not None else torch.full_like(k, Em.shape[1])
-                s_full = n_v + n_txt + 2
-                full = backbone_layer_flops(s_full.double(), cfg.d_model, cfg.mlp_ratio)
-                bb = (self.fastv_layer + 1) * full
-                bb += 2 * s_full.double() * cfg.d_model  # the extra attention-score row
-                rest = L - 1 - self.fastv_layer
-                bb += rest * backbone_layer_flops(
-                    (k + s_full - n_v).double(), cfg.d_model, cfg.mlp_ratio
+            if "tokens" in axes:
+                tmask = source.token_mask(
+                    self, None if token_scores is None else token_scores[miss]
                 )
-            else:
-                zm, n_tok = self.backbone_z(Vm, Em, mm, pm, tmask, lmask)
-                per_layer = backbone_layer_flops(n_tok.double(), cfg.d_model, cfg.mlp_ratio)
-                runs = L if lmask is None else lmask.sum(-1)
-                bb = per_layer * runs
-            z[miss] = zm
-            flops[miss] += bb.to(flops.dtype)
+            if "layers" in axes:
+                probs = gates.layer_probs
+                lmask = source.layer_mask(
+                    self, None if probs is None else probs[miss], miss.numel()
+                )
+            mm = None if text_mask is None else text_mask[miss]
+            out = source.backbone(self, V[miss], E[miss], mm, proprio[miss], tmask, lmask)
+            if out.token_mask is not None:
+                tmask = out.token_mask
+                token_scores = torch.ones(b, n_v, device=dev)
+                token_scores[miss] = out.token_scores
+            z[miss] = out.z
+            flops[miss] += out.flops.to(flops.dtype)
             if tmask is not None:
                 token_mask[miss] = tmask
             if lmask is not None:
                 layer_mask[miss] = lmask
         if bool(hit.any()):
-            z[hit] = z_hit[hit].to(z.dtype)
-            flops[hit] -= 2 * cfg.proprio_dim * cfg.d_model  # the proprio token was not built
+            z[hit] = look.z[hit].to(z.dtype)
+            flops[hit] -= proprio_token_flops(cfg)  # the proprio token was not built
             token_mask[hit] = False
             layer_mask[hit] = False
-
+        # lines 17-18: write z where requested and missed (LRU)
         new_cache = None
-        if use_cache:
-            new_z, new_key, new_valid, new_age = cache_update(
-                cache.z,
-                cache.key,
-                cache.valid,
-                cache.age,
-                key,
-                z,
-                hit_slot=torch.where(hit, slot, torch.full_like(slot, -1)),
-                write=request & ~hit,
-            )
-            new_cache = CacheState(
-                new_z,
-                new_key,
-                new_valid,
-                new_age,
-                cache.hits + hit[:, None].long(),
-                cache.requests + request[:, None].long(),
-            )
-
+        if look is not None:
+            new_cache = self.write_back(cache, look, z, request, hit)
+        # line 21: the DiT head on every sample's z
         chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
+        p_cache = None if gates is None else gates.p_cache
+        layer_probs = None if gates is None else gates.layer_probs
         ones = torch.ones
         return RoutedStep(
             chunk=chunk,
@@ -592,4 +445,33 @@ class RoutedVLA(nn.Module):
             layer_mask=layer_mask,
             flops=flops[:, None].float(),
             cache=new_cache,
+        )
+
+    @staticmethod
+    def write_back(
+        cache: CacheState,
+        look: CacheLookup,
+        z: torch.Tensor,
+        request: torch.Tensor,
+        hit: torch.Tensor,
+    ) -> CacheState:
+        """Lines 17-18: ``C.Put(k, z)`` where requested and missed, the hit slot refreshed, and
+        the episode's hit/request counts."""
+        new_z, new_key, new_valid, new_age = cache_update(
+            cache.z,
+            cache.key,
+            cache.valid,
+            cache.age,
+            look.key,
+            z,
+            hit_slot=torch.where(hit, look.slot, torch.full_like(look.slot, -1)),
+            write=request & ~hit,
+        )
+        return CacheState(
+            new_z,
+            new_key,
+            new_valid,
+            new_age,
+            cache.hits + hit[:, None].long(),
+            cache.requests + request[:, None].long(),
         )

@@ -117,9 +117,7 @@ class RoutingConfig:
         default=None, metadata={"help": "static-layer-drop: layers skipped (none: default)"}
     )
     #: visual-similarity-cache: sign bits of its vision-only hash
-    similarity_bits: int = field(
-        default=8, metadata={"help": "visual-similarity-cache: hash bits"}
-    )
+    similarity_bits: int = field(default=8, metadata={"help": "visual-similarity-cache: hash bits"})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -27,39 +27,16 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
-from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
+from ac2vla_rl.keys import GATE_KEYS, ROUTE_KEYS
+from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig
-from ac2vla_rl.models.ensemble import AdaptiveEnsembler
 from ac2vla_rl.models.flops import dense_step_flops
+from ac2vla_rl.models.routed import RoutedStep
 from ac2vla_rl.models.vla import DenseVLA
+from ac2vla_rl.policy.base import VLAPolicyBase, flatten_observation
 
-__all__ = [
-    "CHECKPOINT_FORMAT",
-    "CHECKPOINT_VERSION",
-    "DenseVLAPolicy",
-    "GATE_KEYS",
-    "dense_vla_from_dict",
-    "ensembled_action",
-    "episode_starts",
-    "flatten_observation",
-    "ROUTE_KEYS",
-    "load_dense_vla",
-]
-
-CHECKPOINT_FORMAT = "ac2vla_rl.dense_vla"
-CHECKPOINT_VERSION = 1
-#: gate outputs (scores in [0, 1])
-GATE_KEYS = (("gates", "cache"), ("gates", "tokens"), ("gates", "layers"))
-#: route outputs (decisions and the step's counted FLOPs)
-ROUTE_KEYS = (
-    ("route", "cache_request"),
-    ("route", "cache_hit"),
-    ("route", "token_mask"),
-    ("route", "layer_mask"),
-    ("route", "flops"),
-)
+__all__ = ["DenseVLAPolicy", "dense_vla_from_dict", "load_dense_vla"]
 
 
 def load_dense_vla(path: str | os.PathLike, device: torch.device | str | None = None) -> DenseVLA:
@@ -72,9 +49,7 @@ def load_dense_vla(path: str | os.PathLike, device: torch.device | str | None = 
         ValueError: corrupt file, wrong format or version, missing keys, an invalid config, or
             weights that do not fit the config (the message names the mismatched entries).
     """
-    return dense_vla_from_dict(
-        read_checkpoint(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION), path, device
-    )
+    return dense_vla_from_dict(load_checkpoint(path, "teacher"), path, device)
 
 
 def dense_vla_from_dict(
@@ -96,44 +71,7 @@ def dense_vla_from_dict(
     return model.to(device) if device is not None else model
 
 
-def flatten_observation(
-    tensordict: TensorDictBase, config: VLAConfig, device: torch.device
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size, torch.device]:
-    """``pixels`` ``[B, 3, H, W]``, ``proprio`` ``[B, P]``, ``task_id`` ``[B, 1]`` on ``device``
-    from a tensordict of any batch shape, with that batch shape and the input's device."""
-    pixels = tensordict.get("pixels")
-    px = pixels.reshape(-1, *pixels.shape[-3:]).to(device)
-    proprio = tensordict.get("proprio").reshape(-1, config.proprio_dim).to(device)
-    task_id = tensordict.get("task_id").reshape(-1, 1).to(device)
-    return px, proprio, task_id, pixels.shape[:-3], pixels.device
-
-
-def episode_starts(tensordict: TensorDictBase, n: int, device: torch.device) -> torch.Tensor:
-    """``[n]`` bool on ``device``: the samples that start an episode (``is_init`` True or
-    ``step_count`` 0; all False when the input has neither key)."""
-    starts = torch.zeros(n, dtype=torch.bool, device=device)
-    count = tensordict.get("step_count", None)
-    if count is not None:
-        starts |= count.reshape(n).to(device) == 0
-    init = tensordict.get("is_init", None)
-    if init is not None:
-        starts |= init.reshape(n).to(device, torch.bool)
-    return starts
-
-
-def ensembled_action(
-    ensembler: AdaptiveEnsembler, tensordict: TensorDictBase, chunk: torch.Tensor
-) -> torch.Tensor:
-    """The ensembled action ``[n, A]`` of this step's chunks ``[n, H+1, A]``: the envs that
-    start an episode (:func:`episode_starts`) forget their earlier chunks first; a batch of
-    another size starts afresh."""
-    if ensembler.batch_size not in (None, chunk.shape[0]):
-        ensembler.reset()
-    ensembler.reset(episode_starts(tensordict, chunk.shape[0], chunk.device))
-    return ensembler.update(chunk)
-
-
-class DenseVLAPolicy(TensorDictModuleBase):
+class DenseVLAPolicy(VLAPolicyBase):
     """Dense VLA policy: every vision token, every layer, a fresh backbone pass every step.
 
     Args:
@@ -193,14 +131,13 @@ class DenseVLAPolicy(TensorDictModuleBase):
     ):
         super().__init__()
         self.model = model if model is not None else DenseVLA(config)
-        if device is not None:
-            self.model.to(device)
-        self.ddim_steps = ddim_steps
-        self.ensembler = (
-            AdaptiveEnsembler(self.config.chunk_len, ensemble_alpha) if ensemble else None
+        self.setup(
+            seed=seed,
+            ddim_steps=ddim_steps,
+            ensemble=ensemble,
+            ensemble_alpha=ensemble_alpha,
+            device=device,
         )
-        self.generator: torch.Generator | None = None
-        self.reset_noise(seed)
         self._flops_cache: dict[int, float] = {}
         # this step's analytic FLOPs for each task_id, built once: the per-step path only indexes
         lengths = self.model.text.mask.sum(-1).tolist()
@@ -213,57 +150,18 @@ class DenseVLAPolicy(TensorDictModuleBase):
         self.eval()  # a policy acts; training goes through DenseVLA.loss
 
     @property
-    def config(self) -> VLAConfig:
-        """The model's configuration."""
-        return self.model.config
-
-    @property
-    def device(self) -> torch.device:
-        """The device the model runs on."""
-        return self.model.cognition.device
-
-    def reset_noise(self, seed: int | None) -> None:
-        """Reseed the policy's noise generator (``None``: use the global RNG)."""
-        if seed is None:
-            self.generator = None
-        else:
-            self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
-
-    def _apply(self, fn, *args, **kwargs):  # keep the generator on the model's device
-        out = super()._apply(fn, *args, **kwargs)
-        if self.generator is not None and self.generator.device != self.device:
-            state = self.generator.initial_seed()
-            self.generator = torch.Generator(device=self.device).manual_seed(state)
-        return out
+    def vla(self) -> DenseVLA:
+        """The network."""
+        return self.model
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
-        dev = self.device
-        px, proprio, task_id, lead, out_device = flatten_observation(tensordict, cfg, dev)
-        model = self.model
-        z = model.forward_z(px, proprio, task_id)
-        chunk = model.sample_actions(z, generator=self.generator, steps=self.ddim_steps)
-        action = chunk[:, 0]
-        if self.ensembler is not None:
-            action = ensembled_action(self.ensembler, tensordict, chunk)
-        n = px.shape[0]
-        ones = torch.ones
-        out = {
-            "action": action.clamp(-1.0, 1.0),
-            "action_chunk": chunk,
-            ("gates", "cache"): torch.zeros(n, 1, device=dev),
-            ("gates", "tokens"): ones(n, cfg.n_vision, device=dev),
-            ("gates", "layers"): ones(n, cfg.n_layers, device=dev),
-            ("route", "cache_request"): torch.zeros(n, 1, dtype=torch.bool, device=dev),
-            ("route", "cache_hit"): torch.zeros(n, 1, dtype=torch.bool, device=dev),
-            ("route", "token_mask"): ones(n, cfg.n_vision, dtype=torch.bool, device=dev),
-            ("route", "layer_mask"): ones(n, cfg.n_layers, dtype=torch.bool, device=dev),
-            ("route", "flops"): self._step_flops(task_id),
-        }
-        for key, value in out.items():
-            tensordict.set(key, value.reshape(*lead, *value.shape[1:]).to(out_device))
-        return tensordict
+        px, proprio, task_id, lead, out_device = flatten_observation(tensordict, cfg, self.device)
+        z = self.model.forward_z(px, proprio, task_id)
+        chunk = self.model.sample_actions(z, generator=self.generator, steps=self.ddim_steps)
+        step = RoutedStep.dense(chunk, z, self._step_flops(task_id), cfg.n_vision, cfg.n_layers)
+        return self.write_step(tensordict, step, lead, out_device)
 
     def step_flops(self, n_text: int) -> float:
         """Analytic FLOPs of one dense step (batch 1) with ``n_text`` instruction tokens."""
@@ -276,19 +174,15 @@ class DenseVLAPolicy(TensorDictModuleBase):
         return self._flops_by_task[task_id.reshape(-1)]
 
     # -- checkpoints -------------------------------------------------------------------
-    def checkpoint_dict(self, metadata: dict[str, Any] | None = None) -> dict[str, Any]:
-        """The checkpoint content: format, version, config (plain dict), state dict, metadata."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "config": self.config.to_dict(),
-            "state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
-            "metadata": dict(metadata or {}),
-        }
-
     def save_checkpoint(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None):
-        """Write the checkpoint atomically (temporary file, then ``os.replace``)."""
-        atomic_save(self.checkpoint_dict(metadata), path)
+        """Write the teacher checkpoint atomically (:func:`~ac2vla_rl.models.checkpoint.save_checkpoint`)."""
+        save_checkpoint(
+            path,
+            "teacher",
+            config=self.config.to_dict(),
+            state_dict=self.model.state_dict(),
+            metadata=metadata,
+        )
 
     @classmethod
     def from_checkpoint(

@@ -30,6 +30,8 @@ from torchrl.envs.transforms import (
 )
 from torchrl.envs.transforms.utils import _get_reset
 
+from ac2vla_rl.models.cache import delta_proxy, quantize_delta_norm
+
 __all__ = [
     "ACTION_DELTA_KEY",
     "ACTION_DELTA_NORM_KEY",
@@ -118,47 +120,6 @@ def has_step_count(env: EnvBase | None, step_count_key: NestedKey = STEP_COUNT_K
     state_spec = env.full_state_spec
     state_keys = state_spec.keys(True, True) if state_spec is not None else ()
     return key in obs_keys and key in state_keys
-
-
-def quantize_delta_norm(
-    norm: torch.Tensor,
-    num_bins: int = 8,
-    max_norm: float = 1.0,
-) -> torch.Tensor:
-    """Quantises ``action_delta_norm`` into ``num_bins`` uniform bins (the paper's Quant(||Δa||)).
-
-    Bin ``i`` covers ``[i * max_norm / num_bins, (i + 1) * max_norm / num_bins)``;
-    negative values fall in bin ``0``; values ``>= max_norm``, ``+inf`` and ``NaN``
-    fall in the last bin ``num_bins - 1``. The output has the shape of ``norm``
-    (``[..., 1]`` for an ``action_delta_norm`` entry), so it can be concatenated
-    into an integer cache key.
-
-    Args:
-        norm (torch.Tensor): non-negative norms (any floating or integer dtype).
-        num_bins (int, optional): number of bins, ``>= 1``. Defaults to ``8``.
-        max_norm (float, optional): upper edge of the last regular bin, ``> 0``.
-            For actions bounded in ``[-1, 1]^A`` the largest possible norm is
-            ``2 * sqrt(A)``. Defaults to ``1.0``.
-
-    Returns:
-        an ``int64`` tensor with values in ``[0, num_bins - 1]``.
-
-    Examples:
-        >>> import torch
-        >>> from ac2vla_rl.transforms import quantize_delta_norm
-        >>> quantize_delta_norm(torch.tensor([0.0, 0.1, 0.5, 0.99, 1.0, 7.0]), num_bins=4, max_norm=1.0)
-        tensor([0, 0, 2, 3, 3, 3])
-    """
-    if num_bins < 1:
-        raise ValueError(f"num_bins must be >= 1, got {num_bins}.")
-    if not max_norm > 0:
-        raise ValueError(f"max_norm must be > 0, got {max_norm}.")
-    norm = torch.as_tensor(norm)
-    if not norm.dtype.is_floating_point:
-        norm = norm.to(torch.get_default_dtype())
-    norm = torch.nan_to_num(norm, nan=max_norm, posinf=max_norm, neginf=0.0)
-    scaled = norm.clamp(0.0, max_norm) * (num_bins / max_norm)
-    return scaled.floor().to(torch.int64).clamp_(0, num_bins - 1)
 
 
 class ActionContextTransform(LastAction):
@@ -369,7 +330,7 @@ class ActionContextTransform(LastAction):
             delta = action.to(dtype) - prev_action.to(dtype)
             mask = expand_as_right(has_prev.reshape(batch_shape), delta)
             delta = torch.where(mask, delta, torch.zeros((), dtype=dtype, device=delta.device))
-        norm = torch.linalg.vector_norm(delta.reshape(*batch_shape, -1), dim=-1, keepdim=True)
+        norm = delta_proxy(delta.reshape(*batch_shape, -1))
         return delta, norm
 
     def _has_history(
@@ -504,7 +465,7 @@ class ActionContextTransform(LastAction):
         delta = a1.to(dtype) - a2.to(dtype)
         delta = torch.where(expand_as_right(link2, delta), delta, torch.zeros_like(delta))
         delta = self._fill_from_stored(tensordict, self.action_delta_key, delta, (sc >= 2) & ~link2)
-        norm = torch.linalg.vector_norm(delta.reshape(*batch_shape, -1), dim=-1, keepdim=True)
+        norm = delta_proxy(delta.reshape(*batch_shape, -1))
         tensordict.set(self.prev_action_key, prev)
         tensordict.set(self.action_delta_key, delta)
         tensordict.set(self.action_delta_norm_key, norm)

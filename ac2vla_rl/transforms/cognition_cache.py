@@ -16,6 +16,9 @@ from torchrl._utils import _replace_last
 from torchrl.data.tensor_specs import Binary, Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 
+from ac2vla_rl.keys import CACHE, CACHE_FIELDS
+from ac2vla_rl.models.cache import cache_layout
+
 __all__ = [
     "CACHE_KEY",
     "CACHE_FIELDS",
@@ -23,9 +26,7 @@ __all__ = [
     "cache_hit_rate",
 ]
 
-CACHE_KEY = "cache"
-#: leaf names under ``"cache"``: ``(name, dtype, per-env shape)`` with ``K`` slots, ``d`` features
-CACHE_FIELDS: tuple[str, ...] = ("z", "key", "valid", "age", "hits", "requests")
+CACHE_KEY = CACHE
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -180,16 +181,17 @@ class CognitionCacheTransform(TensorDictPrimer):
     def make_cache_spec(
         slots: int, feature_dim: int, device: torch.device | str | None = None
     ) -> Composite:
-        """The unbatched spec of one env's cache (a ``Composite`` with the six leaves)."""
-        return Composite(
-            z=Unbounded((slots, feature_dim), dtype=torch.float32, device=device),
-            key=Unbounded((slots, 2), dtype=torch.int64, device=device),
-            valid=Binary(n=slots, shape=(slots,), dtype=torch.bool, device=device),
-            age=Unbounded((slots,), dtype=torch.int64, device=device),
-            hits=Unbounded((1,), dtype=torch.int64, device=device),
-            requests=Unbounded((1,), dtype=torch.int64, device=device),
-            device=device,
-        )
+        """The unbatched spec of one env's cache (a ``Composite`` with the six leaves of
+        :func:`~ac2vla_rl.models.cache.cache_layout`)."""
+        leaves = {
+            name: (
+                Binary(n=shape[-1], shape=shape, dtype=dtype, device=device)
+                if dtype is torch.bool
+                else Unbounded(shape, dtype=dtype, device=device)
+            )
+            for name, (shape, dtype) in cache_layout(slots, feature_dim).items()
+        }
+        return Composite(leaves, device=device)
 
     @property
     def cache_keys(self) -> list[tuple[str, ...]]:

@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 import torch
 
 import ac2vla_rl
-from ac2vla_rl.cli import parse_options
+from ac2vla_rl.cli import explicit_options, parse_options
+from ac2vla_rl.models.routing import RoutingConfig
 
 
 @dataclass
@@ -45,8 +46,14 @@ class RecordOptions:
         default=str(ac2vla_rl.DEFAULT_TEACHER), metadata={"help": "dense teacher checkpoint"}
     )
     router: str | None = field(default=None, metadata={"help": "router checkpoint (routed modes)"})
-    keep_ratio: float = field(default=0.4, metadata={"help": "vision-token keep ratio (routed)"})
-    tau_cache: float = field(default=0.2, metadata={"help": "cache reuse threshold (routed)"})
+    routing: RoutingConfig = field(
+        default_factory=RoutingConfig,
+        metadata={
+            "help": "routing options of the routed modes (a router checkpoint's own, replaced "
+            "by the flags given)",
+            "skip": ["mode"],
+        },
+    )
     max_steps: int | None = field(
         default=None, metadata={"help": "episode step limit (none: the task's horizon)"}
     )
@@ -78,14 +85,15 @@ def main(argv: list[str] | None = None) -> dict:
 
         opts = parse_options(RecordOptions, argv[1:], description="record closed-loop episodes")
         torch.set_num_threads(opts.threads)
+        overrides = explicit_options(RecordOptions, argv[1:], opts.routing)
         policies = {
             mode: make_policy(
                 mode,
                 opts.teacher,
                 opts.router if mode != "dense" else None,
+                routing=opts.routing if opts.router is None else None,
                 seed=opts.seed,
-                keep_ratio=opts.keep_ratio,
-                tau_cache=opts.tau_cache,
+                **overrides,
             )
             for mode in dict.fromkeys(opts.mode)
         }

@@ -43,7 +43,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 import ac2vla_rl
-from ac2vla_rl.models.routed import AXES, parse_axes
+from ac2vla_rl.models.routing import AXES, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.viz.rerun import RerunLogger, close_recording, log_rollout, open_recording
 
@@ -85,16 +85,18 @@ def make_policy(
     teacher: str | os.PathLike = ac2vla_rl.DEFAULT_TEACHER,
     router: str | os.PathLike | None = None,
     *,
+    routing: RoutingConfig | None = None,
     seed: int | None = 0,
-    keep_ratio: float = 0.4,
-    tau_cache: float = 0.2,
     device: torch.device | str | None = None,
+    **overrides: Any,
 ) -> TensorDictModuleBase:
     """The policy a recording runs: the dense teacher, or the routed policy in ``mode``.
 
     ``"dense"`` loads :class:`~ac2vla_rl.policy.DenseVLAPolicy` from ``teacher``; the other modes
-    load :class:`~ac2vla_rl.policy.RoutedVLAPolicy` from ``teacher`` and the
-    ``router`` checkpoint, with the given ``keep_ratio`` and ``tau_cache``.
+    load :class:`~ac2vla_rl.policy.RoutedVLAPolicy` from ``teacher`` and the ``router``
+    checkpoint, with ``routing`` (the router checkpoint's routing options when None) and then
+    the :class:`~ac2vla_rl.models.routing.RoutingConfig` fields in ``overrides``
+    (``keep_ratio=``, ``tau_cache=``, ...).
 
     Raises:
         ValueError: unknown ``mode``, or a ``router`` with ``mode="dense"``.
@@ -113,13 +115,7 @@ def make_policy(
             )
         return DenseVLAPolicy.from_checkpoint(teacher, seed=seed, device=device)
     return RoutedVLAPolicy.from_checkpoint(
-        teacher,
-        router_path=router,
-        mode=mode,
-        keep_ratio=keep_ratio,
-        tau_cache=tau_cache,
-        seed=seed,
-        device=device,
+        teacher, router, routing, mode=mode, seed=seed, device=device, **overrides
     )
 
 
