@@ -24,6 +24,8 @@ from functools import partial
 
 import torch
 
+from ac2vla_rl.keys import ACTION
+
 
 def _median_ratio(a: list[float], b: list[float]) -> float:
     return statistics.median(x / y for x, y in zip(a, b, strict=True))
@@ -56,7 +58,7 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
         td = env.reset()
         t0 = time.perf_counter()
         for a in actions:
-            td = env.step(td.set("action", a)).get("next")
+            td = env.step(td.set(ACTION, a)).get("next")
         return (time.perf_counter() - t0) / steps
 
     raw_times, env_times = [], []

@@ -29,14 +29,16 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
+from torch.utils.flop_counter import FlopCounterMode
 
 import ac2vla_rl
 from ac2vla_rl.eval import make_eval_env
-from ac2vla_rl.models import measure_flops
+from ac2vla_rl.keys import CACHE, CACHE_HIT, CONTEXT_KEYS, FLOPS, LAYER_MASK, TOKEN_MASK
 from ac2vla_rl.models.cache import vision_hash, vision_pool
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
-KEEP = ("pixels", "proprio", "task_id", "prev_action", "action_delta", "step_count")
+#: what the policies read of a recorded step (the routed ones also the action context)
+KEEP = ("pixels", "proprio", "task_id", *CONTEXT_KEYS)
 
 
 def record(teacher_path: str, task: str, steps: int, seed: int) -> list[TensorDictBase]:
@@ -99,15 +101,35 @@ def run_sequence(policy, frames: list[TensorDictBase]) -> tuple[list[float], lis
         td = frame.clone()
         if cache is not None:
             if state is None or int(td["step_count"]) == 0:
-                state = cache.forward(td.clone()).select("cache")  # an empty cache
+                state = cache.forward(td.clone()).select(CACHE)  # an empty cache
             td.update(state)
         t0 = time.perf_counter()
         out = policy(td)
         times.append(time.perf_counter() - t0)
         if cache is not None:
-            state = out.get("next").select("cache").clone()
+            state = out.get("next").select(CACHE).clone()
         outs.append(out)
     return times, outs
+
+
+def route_means(outs: list[TensorDictBase]) -> dict[str, float]:
+    """Per-step means of the route keys the policy wrote over one pass."""
+    return {
+        "flops": statistics.fmean(float(o[FLOPS]) for o in outs),
+        "hit": statistics.fmean(float(o[CACHE_HIT]) for o in outs),
+        "tokens": statistics.fmean(float(o[TOKEN_MASK].sum()) for o in outs),
+        "layers": statistics.fmean(float(o[LAYER_MASK].sum()) for o in outs),
+    }
+
+
+def flop_check(policy, frame: TensorDictBase) -> float:
+    """The policy's own FLOP count of one step over ``FlopCounterMode``'s count of that call."""
+    td = frame.clone()
+    if getattr(policy, "needs_cache", False):
+        td.update(policy.cache_transform().forward(td.clone()).select(CACHE))
+    with FlopCounterMode(display=False) as counter:
+        counted = float(policy(td)[FLOPS])
+    return counted / int(counter.get_total_flops())
 
 
 def main() -> None:
@@ -129,25 +151,16 @@ def main() -> None:
         run_sequence(pol, frames[:5])
     times: dict[str, list[float]] = {name: [] for name in pols}
     stats: dict[str, dict] = {}
-    for _ in range(args.repeats):
+    for r in range(args.repeats):
         for name, pol in pols.items():
             pol.reset_noise(0)
             t, outs = run_sequence(pol, frames)
             times[name].append(statistics.fmean(t))  # this round's mean step time
-            stats[name] = {
-                "flops": statistics.fmean(float(o["route", "flops"]) for o in outs),
-                "hit": statistics.fmean(float(o["route", "cache_hit"]) for o in outs),
-                "tokens": statistics.fmean(float(o["route", "token_mask"].sum()) for o in outs),
-                "layers": statistics.fmean(float(o["route", "layer_mask"].sum()) for o in outs),
-            }
+            if r == 0:  # every round routes alike (same frames, fresh cache, noise reseeded)
+                stats[name] = route_means(outs)
     # counted vs FlopCounterMode on one step (a miss) per method
     for name, pol in pols.items():
-        td = frames[3].clone()
-        if getattr(pol, "needs_cache", False):
-            td.update(pol.cache_transform().forward(td.clone()).select("cache"))
-        counted = float(pol(td.clone())["route", "flops"])
-        measured = measure_flops(pol, td.clone())
-        stats[name]["flop_check"] = counted / measured
+        stats[name]["flop_check"] = flop_check(pol, frames[3])
 
     base_ms = statistics.median(times["dense teacher"]) * 1e3
     base_f = stats["dense teacher"]["flops"]

@@ -33,6 +33,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
+from ac2vla_rl.keys import CACHE_HIT, CACHE_REQUEST, FLOPS, LAYER_MASK, TOKEN_MASK
+
 __all__ = ["evaluate_success", "make_eval_env", "wilson_interval"]
 
 
@@ -83,15 +85,15 @@ def _route_stats(td: TensorDictBase) -> dict[str, float]:
     """Per-episode sums over steps of the route keys a (dense or routed) policy wrote."""
     stats = {}
     keys = td.keys(include_nested=True)
-    if ("route", "flops") in keys:
-        stats["flops_per_step"] = float(td["route", "flops"].double().sum())
-    if ("route", "cache_hit") in keys:
-        stats["cache_hit_rate"] = float(td["route", "cache_hit"].float().sum())
-        stats["cache_request_rate"] = float(td["route", "cache_request"].float().sum())
-    if ("route", "token_mask") in keys:
-        stats["tokens_kept"] = float(td["route", "token_mask"].float().sum())
-    if ("route", "layer_mask") in keys:
-        stats["layers_run"] = float(td["route", "layer_mask"].float().sum())
+    if FLOPS in keys:
+        stats["flops_per_step"] = float(td[FLOPS].double().sum())
+    if CACHE_HIT in keys:
+        stats["cache_hit_rate"] = float(td[CACHE_HIT].float().sum())
+        stats["cache_request_rate"] = float(td[CACHE_REQUEST].float().sum())
+    if TOKEN_MASK in keys:
+        stats["tokens_kept"] = float(td[TOKEN_MASK].float().sum())
+    if LAYER_MASK in keys:
+        stats["layers_run"] = float(td[LAYER_MASK].float().sum())
     return stats
 
 
@@ -178,10 +180,23 @@ def evaluate_success(
     Returns:
         ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
         ``, "episode_seeds", "episode_success": [bool], "lengths": [int], "mean_length",
-        "image_size", "max_steps", "wall_s"}``, plus the step-weighted means of the route keys
-        the policy wrote: ``flops_per_step``, ``cache_hit_rate``, ``cache_request_rate``,
-        ``tokens_kept``, ``layers_run``. A policy with ``needs_cache`` True gets its
-        ``cache_transform()`` appended to each env.
+        "image_size", "max_steps", "wall_s"}``, plus, for the route keys the policy wrote, their
+        means per step over all episodes' steps (sums over the steps, divided by the number of
+        steps):
+
+        - ``flops_per_step``: ``("route", "flops")``, the FLOPs the policy counted for a step;
+        - ``cache_hit_rate``: ``("route", "cache_hit")``, cache hits *per step*, i.e. the share
+          of steps that reused the cached features (not hits per request, which is what
+          :func:`ac2vla_rl.transforms.cache_hit_rate` computes: divide by
+          ``cache_request_rate`` for that);
+        - ``cache_request_rate``: ``("route", "cache_request")``, the share of steps whose
+          router requested reuse;
+        - ``tokens_kept``: vision tokens kept per step (``("route", "token_mask")`` set
+          entries; 0 on a cache hit);
+        - ``layers_run``: backbone layers executed per step (``("route", "layer_mask")`` set
+          entries; 0 on a cache hit).
+
+        A policy with ``needs_cache`` True gets its ``cache_transform()`` appended to each env.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

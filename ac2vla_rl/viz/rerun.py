@@ -81,6 +81,18 @@ import rerun.blueprint as rrb
 import torch
 from tensordict import TensorDictBase
 
+from ac2vla_rl.keys import (
+    ACTION,
+    CACHE_HIT,
+    CACHE_REQUEST,
+    FLOPS,
+    LAYER_MASK,
+    LAYER_PROBS,
+    P_CACHE,
+    TOKEN_MASK,
+    TOKEN_SCORES,
+)
+
 __all__ = [
     "ENTITY_PATHS",
     "STEP_ENTITY_PATHS",
@@ -98,17 +110,17 @@ __all__ = [
 #: entity paths and what they hold (relative to the method prefix, when there is one)
 ENTITY_PATHS: dict[str, str] = {
     "camera/image": "pixels, uint8 RGB",
-    "camera/token_scores": "('gates', 'tokens') keep scores: a patch-resolution heatmap",
-    "camera/token_mask": "('route', 'token_mask'): pruned patches darkened (patch resolution)",
-    "gates/layers": "('gates', 'layers'), one series per layer",
+    "camera/token_scores": f"{TOKEN_SCORES!r} keep scores: a patch-resolution heatmap",
+    "camera/token_mask": f"{TOKEN_MASK!r}: pruned patches darkened (patch resolution)",
+    "gates/layers": f"{LAYER_PROBS!r}, one series per layer",
     "gates/layers_bar": "this step's layer gates as a bar chart",
-    "gates/cache": "('gates', 'cache') p_cache",
-    "route/cache_request": "('route', 'cache_request') as 0/1",
-    "route/cache_hit": "('route', 'cache_hit') as 0/1",
+    "gates/cache": f"{P_CACHE!r} p_cache",
+    "route/cache_request": f"{CACHE_REQUEST!r} as 0/1",
+    "route/cache_hit": f"{CACHE_HIT!r} as 0/1",
     "route/tokens_kept": "number of kept vision tokens",
     "route/layers_run": "number of executed layers",
-    "route/flops": "('route', 'flops') in GFLOP",
-    "action": "action",
+    "route/flops": f"{FLOPS!r} in GFLOP",
+    "action": ACTION,
     "prev_action": "prev_action (a(t-1))",
     "episode": "episode boundaries and the task's instruction (text log)",
 }
@@ -138,18 +150,18 @@ _COLORS = {
     "flops": (240, 240, 240),
 }
 
-# the td keys each part of a step reads
+# the td keys each part of a step reads, by the name a buffered row keeps them under
 _KEYS: dict[str, Any] = {
     "pixels": "pixels",
-    "tokens": ("gates", "tokens"),
-    "token_mask": ("route", "token_mask"),
-    "layers": ("gates", "layers"),
-    "layer_mask": ("route", "layer_mask"),
-    "p_cache": ("gates", "cache"),
-    "cache_request": ("route", "cache_request"),
-    "cache_hit": ("route", "cache_hit"),
-    "flops": ("route", "flops"),
-    "action": "action",
+    "tokens": TOKEN_SCORES,
+    "token_mask": TOKEN_MASK,
+    "layers": LAYER_PROBS,
+    "layer_mask": LAYER_MASK,
+    "p_cache": P_CACHE,
+    "cache_request": CACHE_REQUEST,
+    "cache_hit": CACHE_HIT,
+    "flops": FLOPS,
+    "action": ACTION,
     "prev_action": "prev_action",
     "task_id": "task_id",
     "is_init": "is_init",
@@ -170,6 +182,18 @@ _ROW_KEYS = (
     "prev_action",
 )
 _VISUAL_KEYS = ("pixels", "tokens", "token_mask", "layers", "p_cache")
+# the token maps over the camera image: (row name, entity path, draw order, a bool mask)
+_TOKEN_MAPS = (
+    ("tokens", "camera/token_scores", 1.0, False),
+    ("token_mask", "camera/token_mask", 2.0, True),
+)
+# the route step series: (row name, entity path, series label, the mask's set entries counted)
+_ROUTE_SERIES = (
+    ("cache_request", "route/cache_request", "cache request", False),
+    ("cache_hit", "route/cache_hit", "cache hit", False),
+    ("token_mask", "route/tokens_kept", "tokens kept", True),
+    ("layer_mask", "route/layers_run", "layers run", True),
+)
 
 
 def _viridis_lut() -> np.ndarray:
@@ -293,6 +317,37 @@ def _to_numpy(value: torch.Tensor) -> np.ndarray:
     if value.is_floating_point() and value.dtype not in (torch.float32, torch.float64):
         value = value.float()
     return value.cpu().numpy()
+
+
+def _read_arrays(td: TensorDictBase) -> dict[str, np.ndarray]:
+    """The :data:`_KEYS` entries ``td`` holds, as numpy arrays by their :data:`_KEYS` name."""
+    arrays = {}
+    for name, key in _KEYS.items():
+        value = td.get(key, None)
+        if value is not None:
+            arrays[name] = _to_numpy(value)
+    return arrays
+
+
+def _rows_with(rows: list[dict[str, Any]], name: str) -> list[dict[str, Any]]:
+    return [r for r in rows if name in r]
+
+
+def _first_values(rows: list[dict[str, Any]], name: str, scale: float = 1.0) -> Any:
+    """Scalar columns of each row's first ``name`` value (times ``scale``)."""
+    values = np.stack([r[name][:1] for r in rows]).astype(np.float64) * scale
+    return rr.Scalars.columns(scalars=values)
+
+
+def _set_counts(rows: list[dict[str, Any]], name: str) -> Any:
+    """Scalar columns of the number of set entries of each row's ``name`` mask."""
+    values = np.array([[r[name].astype(bool).sum()] for r in rows], np.float64)
+    return rr.Scalars.columns(scalars=values)
+
+
+def _vectors(rows: list[dict[str, Any]], name: str) -> Any:
+    """Scalar columns, one series per entry, of each row's ``name`` vector."""
+    return rr.Scalars.columns(scalars=np.stack([r[name] for r in rows]).astype(np.float64))
 
 
 def _check_method(method: str | None) -> str:
@@ -656,11 +711,10 @@ class RerunLogger:
                 f"log_step logs one env's step, got batch size {list(tensordict.batch_size)}; "
                 "log td[i] with one logger (method) per env, or use log_rollout for rollouts"
             )
-        arrays = {}
-        for name, key in _KEYS.items():
-            value = tensordict.get(key, None)
-            if value is not None:
-                arrays[name] = _to_numpy(value).reshape(1, *value.shape[tensordict.ndim :])
+        arrays = {
+            name: value.reshape(1, *value.shape[tensordict.ndim :])
+            for name, value in _read_arrays(tensordict).items()
+        }
         self._log_row(arrays, 0)
 
     def _log_row(self, arrays: dict[str, np.ndarray], i: int) -> None:
@@ -722,127 +776,126 @@ class RerunLogger:
         rows, self._rows = self._rows, []
         if not rows:
             return
-        rec, pre = self.recording, self.prefix
+        self._send_camera(rows)
+        self._send_layer_gates(rows)
+        self._send_cache_gate(rows)
+        self._send_route(rows)
+        self._send_actions(rows)
 
-        def send(path: str, name: str, make: Any, among: list[dict[str, Any]] = rows) -> None:
-            sub = [r for r in among if name in r]
+    def _send(self, path: str, rows: list[dict[str, Any]], columns: Any) -> None:
+        """Send ``columns`` (one entry per row of ``rows``) to ``path``, on every timeline."""
+        indexes = [
+            rr.TimeColumn(t, sequence=np.array([r[t] for r in rows], dtype=np.int64))
+            for t in TIMELINES
+        ]
+        self.recording.send_columns(self.prefix + path, indexes=indexes, columns=columns)
+
+    def _send_camera(self, rows: list[dict[str, Any]]) -> None:
+        """``camera/image`` and the token maps over it."""
+        images = _rows_with(rows, "pixels")
+        if not images:
+            return
+        pixels = np.stack([r["pixels"] for r in images]).transpose(0, 2, 3, 1)
+        if self.flip_images:
+            pixels = pixels[:, ::-1]
+        t, height, width, _ = pixels.shape
+        fmt = rr.components.ImageFormat(
+            width=width, height=height, color_model="RGB", channel_datatype="U8"
+        )
+        self._send(
+            "camera/image", images, rr.Image.columns(buffer=pixels.reshape(t, -1), format=[fmt] * t)
+        )
+        for name, path, draw_order, is_mask in _TOKEN_MAPS:
+            self._send_token_map(images, name, path, draw_order, is_mask, height, width)
+
+    def _send_token_map(
+        self,
+        images: list[dict[str, Any]],
+        name: str,
+        path: str,
+        draw_order: float,
+        is_mask: bool,
+        height: int,
+        width: int,
+    ) -> None:
+        """A token map at patch resolution, placed over the image by a static transform."""
+        sub = _rows_with(images, name)
+        if not sub:
+            return
+        values = np.stack([r[name] for r in sub])
+        if is_mask:
+            values = values.astype(bool)
+        grid, patch, top, left = token_geometry(values.shape[-1], height, width)
+        if self.flip_images:
+            top = height - grid * patch - top
+        self._style(
+            path,
+            rr.Transform3D(translation=[left, top, 0.0], scale=[patch, patch, 1.0]),
+            key=(grid, patch, top, left),
+        )
+        colors = token_colors(values)
+        if self.flip_images:
+            colors = colors[:, ::-1]
+        colors = np.ascontiguousarray(colors).reshape(len(sub), -1)
+        fmt = rr.components.ImageFormat(
+            width=grid, height=grid, color_model="RGBA", channel_datatype="U8"
+        )
+        columns = rr.Image.columns(
+            buffer=colors, format=[fmt] * len(sub), draw_order=[draw_order] * len(sub)
+        )
+        self._send(path, sub, columns)
+
+    def _send_layer_gates(self, rows: list[dict[str, Any]]) -> None:
+        """``gates/layers`` (one series per layer) and ``gates/layers_bar``."""
+        layer_rows = _rows_with(rows, "layers")
+        if not layer_rows:
+            return
+        n_layers = len(layer_rows[0]["layers"])
+        self._style(
+            "gates/layers",
+            rr.SeriesLines(names=[f"L{k}" for k in range(n_layers)]),
+            key=n_layers,
+        )
+        self._send("gates/layers", layer_rows, _vectors(layer_rows, "layers"))
+        rec = self.recording
+        for r in layer_rows:  # a bar chart per step (BarChart has no column form)
+            for timeline in TIMELINES:
+                rec.set_time(timeline, sequence=r[timeline])
+            rec.log(self.prefix + "gates/layers_bar", rr.BarChart(r["layers"].astype(np.float64)))
+
+    def _send_cache_gate(self, rows: list[dict[str, Any]]) -> None:
+        """``gates/cache``: p_cache."""
+        sub = _rows_with(rows, "p_cache")
+        if not sub:
+            return
+        self._style("gates/cache", rr.SeriesLines(names=["p_cache"], colors=[_COLORS["p_cache"]]))
+        self._send("gates/cache", sub, _first_values(sub, "p_cache"))
+
+    def _send_route(self, rows: list[dict[str, Any]]) -> None:
+        """The route decisions as 0/1 or counts, and ``route/flops`` in GFLOP."""
+        for name, path, label, count in _ROUTE_SERIES:
+            sub = _rows_with(rows, name)
             if not sub:
-                return
-            indexes = [
-                rr.TimeColumn(t, sequence=np.array([r[t] for r in sub], dtype=np.int64))
-                for t in TIMELINES
-            ]
-            rec.send_columns(pre + path, indexes=indexes, columns=make(sub))
-
-        def scalars(name: str, scale: float = 1.0, count: bool = False) -> Any:
-            def make(sub: list[dict[str, Any]]) -> Any:
-                if count:
-                    values = np.array([[r[name].astype(bool).sum()] for r in sub], np.float64)
-                else:
-                    values = np.stack([r[name][:1] for r in sub]).astype(np.float64) * scale
-                return rr.Scalars.columns(scalars=values)
-
-            return make
-
-        def vectors(name: str) -> Any:
-            def make(sub: list[dict[str, Any]]) -> Any:
-                return rr.Scalars.columns(
-                    scalars=np.stack([r[name] for r in sub]).astype(np.float64)
-                )
-
-            return make
-
-        # -- camera: the image and the token maps (patch resolution, placed by a transform)
-        images = [r for r in rows if "pixels" in r]
-        if images:
-            pixels = np.stack([r["pixels"] for r in images]).transpose(0, 2, 3, 1)
-            if self.flip_images:
-                pixels = pixels[:, ::-1]
-            t, height, width, _ = pixels.shape
-
-            def make_image(sub: list[dict[str, Any]]) -> Any:
-                fmt = rr.components.ImageFormat(
-                    width=width, height=height, color_model="RGB", channel_datatype="U8"
-                )
-                return rr.Image.columns(buffer=pixels.reshape(t, -1), format=[fmt] * t)
-
-            send("camera/image", "pixels", make_image)
-            for name, path, order in (
-                ("tokens", "camera/token_scores", 1.0),
-                ("token_mask", "camera/token_mask", 2.0),
-            ):
-                sub = [r for r in images if name in r]
-                if not sub:
-                    continue
-                values = np.stack([r[name] for r in sub])
-                if name == "token_mask":
-                    values = values.astype(bool)
-                grid, patch, top, left = token_geometry(values.shape[-1], height, width)
-                if self.flip_images:
-                    top = height - grid * patch - top
-                self._style(
-                    path,
-                    rr.Transform3D(translation=[left, top, 0.0], scale=[patch, patch, 1.0]),
-                    key=(grid, patch, top, left),
-                )
-                colors = token_colors(values)
-                if self.flip_images:
-                    colors = colors[:, ::-1]
-                colors = np.ascontiguousarray(colors).reshape(len(sub), -1)
-
-                def make_map(s: list[dict[str, Any]], colors=colors, grid=grid, order=order) -> Any:
-                    fmt = rr.components.ImageFormat(
-                        width=grid, height=grid, color_model="RGBA", channel_datatype="U8"
-                    )
-                    return rr.Image.columns(
-                        buffer=colors, format=[fmt] * len(s), draw_order=[order] * len(s)
-                    )
-
-                send(path, name, make_map, among=images)
-        # -- gates
-        layer_rows = [r for r in rows if "layers" in r]
-        if layer_rows:
-            n_layers = len(layer_rows[0]["layers"])
+                continue
             self._style(
-                "gates/layers",
-                rr.SeriesLines(names=[f"L{k}" for k in range(n_layers)]),
-                key=n_layers,
+                path,
+                rr.SeriesLines(
+                    names=[label], colors=[_COLORS[name]], interpolation_mode="StepAfter"
+                ),
             )
-            send("gates/layers", "layers", vectors("layers"))
-            for r in layer_rows:  # a bar chart per step (BarChart has no column form)
-                rec.set_time("step", sequence=r["step"])
-                rec.set_time("episode", sequence=r["episode"])
-                rec.set_time("episode_step", sequence=r["episode_step"])
-                rec.log(pre + "gates/layers_bar", rr.BarChart(r["layers"].astype(np.float64)))
-        if any("p_cache" in r for r in rows):
-            self._style(
-                "gates/cache", rr.SeriesLines(names=["p_cache"], colors=[_COLORS["p_cache"]])
-            )
-            send("gates/cache", "p_cache", scalars("p_cache"))
-        # -- route
-        for name, path, label in (
-            ("cache_request", "route/cache_request", "cache request"),
-            ("cache_hit", "route/cache_hit", "cache hit"),
-            ("token_mask", "route/tokens_kept", "tokens kept"),
-            ("layer_mask", "route/layers_run", "layers run"),
-        ):
-            if any(name in r for r in rows):
-                self._style(
-                    path,
-                    rr.SeriesLines(
-                        names=[label], colors=[_COLORS[name]], interpolation_mode="StepAfter"
-                    ),
-                )
-                send(path, name, scalars(name, count=name.endswith("mask")))
-        if any("flops" in r for r in rows):
+            self._send(path, sub, _set_counts(sub, name) if count else _first_values(sub, name))
+        sub = _rows_with(rows, "flops")
+        if sub:
             self._style("route/flops", rr.SeriesLines(names=["GFLOP"], colors=[_COLORS["flops"]]))
-            send("route/flops", "flops", scalars("flops", scale=1e-9))
-        # -- actions
+            self._send("route/flops", sub, _first_values(sub, "flops", scale=1e-9))
+
+    def _send_actions(self, rows: list[dict[str, Any]]) -> None:
+        """``action`` and ``prev_action`` (every row has both)."""
         n_action = len(rows[0]["action"])
         names = list(_ACTION_NAMES7) if n_action == 7 else [f"a{k}" for k in range(n_action)]
         for path in ("action", "prev_action"):
             self._style(path, rr.SeriesLines(names=names), key=n_action)
-            send(path, path, vectors(path))
+            self._send(path, rows, _vectors(rows, path))
 
     # -- closing -------------------------------------------------------------------------
     def close(self) -> None:
@@ -932,11 +985,7 @@ def log_rollout(
     try:
         first = True
         for env_td in _time_major(rollout):
-            arrays = {}
-            for name, key in _KEYS.items():
-                value = env_td.get(key, None)
-                if value is not None:
-                    arrays[name] = _to_numpy(value)
+            arrays = _read_arrays(env_td)
             steps = env_td.shape[0]
             done = arrays.get("done")
             init = arrays.get("is_init")
