@@ -174,6 +174,9 @@ def options_given(cls: type, argv: list[str] | None = None) -> set[str]:
 def explicit_options(cls: type, argv: list[str] | None, part: Any) -> dict[str, Any]:
     """The fields of ``part`` (an embedded options dataclass of ``cls``'s, as parsed) whose flags
     ``argv`` sets explicitly, with their values: the overrides of options saved elsewhere (a
-    router checkpoint's routing options)."""
+    router checkpoint's routing options). Fields of ``part`` left out of the flags (``skip``)
+    are never among them."""
     given = options_given(cls, argv)
-    return {f.name: getattr(part, f.name) for f in dataclasses.fields(part) if f.name in given}
+    groups = {f.name for f in dataclasses.fields(cls) if _hints(cls)[f.name] is type(part)}
+    mine = {name for name, *_, group in _fields(cls) if group in groups}
+    return {name: getattr(part, name) for name in sorted(given & mine)}

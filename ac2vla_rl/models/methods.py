@@ -62,11 +62,13 @@ __all__ = [
 
 class Gates(NamedTuple):
     """A step's gates (``B`` samples): ``p_cache`` ``[B, 1]``, ``token_scores`` ``[B, N_v]``,
-    ``layer_probs`` ``[B, L]``; None where the method has no such gate."""
+    ``layer_probs`` ``[B, L]``; None where the method has no such gate. ``cue`` ``[B, C]`` is
+    the cache cue the router read (None without a router)."""
 
     p_cache: torch.Tensor | None = None
     token_scores: torch.Tensor | None = None
     layer_probs: torch.Tensor | None = None
+    cue: torch.Tensor | None = None
 
 
 class BackboneOut(NamedTuple):
@@ -169,7 +171,7 @@ class RouterGates(GateSource):
             tokens="tokens" in axes,
             layers="layers" in axes,
         )
-        return Gates(out.p_cache, out.token_scores, out.layer_probs)
+        return Gates(out.p_cache, out.token_scores, out.layer_probs, cue)
 
     def token_mask(self, routed, scores):
         return topk_mask(scores, routed.routing.keep_ratio)

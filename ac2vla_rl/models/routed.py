@@ -91,7 +91,8 @@ class RoutedStep(NamedTuple):
     ``[B, N_v]``; ``layer_probs`` ``[B, L]``; ``request``/``hit`` bool ``[B, 1]``;
     ``token_mask`` bool ``[B, N_v]`` and ``layer_mask`` bool ``[B, L]`` (what ran: all False on a
     hit); ``flops`` ``[B, 1]`` the step's counted FLOPs; ``cache`` the new :class:`CacheState` (None
-    when the cache axis is off).
+    when the cache axis is off); ``cue`` ``[B, C]`` the router's cache cue (None without a
+    router; distillation stores it as the router's input).
     """
 
     chunk: torch.Tensor
@@ -105,6 +106,7 @@ class RoutedStep(NamedTuple):
     layer_mask: torch.Tensor
     flops: torch.Tensor
     cache: CacheState | None
+    cue: torch.Tensor | None = None
 
     @classmethod
     def dense(
@@ -445,6 +447,7 @@ class RoutedVLA(nn.Module):
             layer_mask=layer_mask,
             flops=flops[:, None].float(),
             cache=new_cache,
+            cue=None if gates is None else gates.cue,
         )
 
     @staticmethod
