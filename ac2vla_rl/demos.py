@@ -5,8 +5,9 @@ A demonstration store is a folder:
 - ``demos.json``: the metadata, the source of truth (format version, frame keys with shapes and
   dtypes, committed frame count, one record per episode, per-task counts and failures). It is
   rewritten atomically (temporary file, ``fsync``, :func:`os.replace`) after every episode.
-- ``storage/`` (or ``storage-<n>/`` after the capacity grew): a
-  :class:`~torchrl.data.LazyMemmapStorage` of frames, one row per environment step:
+- ``storage/`` (or ``storage-<n>/`` after the capacity grew): the frames, memory-mapped, in the
+  layout a :class:`~torchrl.data.LazyMemmapStorage` dumps (read through a
+  :class:`~torchrl.data.TensorStorage`), one row per environment step:
 
   ========================  ===========================  ======================================
   key                       dtype, shape                 meaning
@@ -59,7 +60,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
+from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
 from ac2vla_rl.envs.tasks import get_task, task_names
@@ -120,6 +121,18 @@ def _write_json_atomic(path: Path, data: dict) -> None:
         os.fsync(f.fileno())
     os.replace(tmp, path)
     _fsync_dir(path.parent)
+
+
+def _storage_over(rows: TensorDictBase, length: int) -> TensorStorage:
+    """A :class:`~torchrl.data.TensorStorage` over every row of a storage folder (``rows``,
+    memory-mapped) that holds its first ``length`` rows: what it reads, samples and dumps.
+
+    TorchRL has no length setter: ``load_state_dict`` restores ``initialized`` and the length,
+    and its empty ``_storage`` entry copies no tensor (the rows stay memory-mapped).
+    """
+    storage = TensorStorage(rows)
+    storage.load_state_dict({"_storage": {}, "initialized": True, "_len": int(length)})
+    return storage
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
@@ -215,7 +228,8 @@ class DemoStore:
         self.path = Path(path)
         self.readonly = bool(readonly)
         self.discarded_frames = 0
-        self._storage: LazyMemmapStorage | None = None
+        self._rows: TensorDictBase | None = None
+        self._storage: TensorStorage | None = None
         if (self.path / METADATA_FILE).is_file() or readonly:
             self.meta = read_metadata(self.path)
             stored = self.meta["pixels_shape"]
@@ -283,9 +297,17 @@ class DemoStore:
         )
 
     @property
-    def storage(self) -> LazyMemmapStorage | None:
-        """The frames' :class:`~torchrl.data.LazyMemmapStorage` (``None`` while empty)."""
+    def storage(self) -> TensorStorage | None:
+        """The committed frames: a :class:`~torchrl.data.TensorStorage` over :attr:`rows` whose
+        length is :attr:`frames` (``None`` while empty)."""
         return self._storage
+
+    @property
+    def rows(self) -> TensorDictBase | None:
+        """Every row of the storage folder, committed or not: a memory-mapped ``TensorDict`` of
+        ``capacity`` rows (``None`` while empty). Rows past :attr:`frames` have ``episode == -1``
+        (in a read-only store, until a writable open discards a partial episode)."""
+        return self._rows
 
     # -- storage files ----------------------------------------------------------------------
     def _storage_path(self, name: str) -> Path:
@@ -311,51 +333,50 @@ class DemoStore:
                 f"{METADATA_FILE} in {str(self.path)!r} names the storage folder {name!r}, "
                 "which is missing"
             )
-        storage = LazyMemmapStorage(self.meta["capacity"], scratch_dir=folder)
-        if self.readonly:
-            # copy-on-write mappings: works on read-only files, and stray writes never reach
-            # the disk
-            storage._storage = TensorDict.load_memmap(folder, mode="r")
-            storage.initialized = True
-        else:
-            storage.loads(folder)
-        data = storage._storage
-        missing = [_key_name(k) for k in self.frame_keys if k not in data.keys(include_nested=True)]
+        # read-only: copy-on-write mappings, which work on read-only files and never carry a
+        # stray write to the disk
+        rows = TensorDict.load_memmap(folder, mode="r" if self.readonly else None)
+        missing = [_key_name(k) for k in self.frame_keys if k not in rows.keys(include_nested=True)]
         if missing:
             raise ValueError(
                 f"the storage in {str(folder)!r} lacks the keys {missing} its metadata lists"
             )
-        # The committed count is the metadata's; anything written past it is an episode that
-        # was in flight when a previous process died.
+        # The committed count is the metadata's, not torchrl's checkpoint's; anything written
+        # past it is an episode that was in flight when a previous process died.
         frames = self.frames
-        tail = data["episode"][frames:]
-        partial_frames = int((tail >= 0).sum())
+        partial_frames = int((rows["episode"][frames:] >= 0).sum())
         if partial_frames:
             self.discarded_frames = partial_frames
             logger.warning(
                 "discarding %d frames of an uncommitted episode in %s", partial_frames, folder
             )
             if not self.readonly:
-                data["episode"][frames:] = -1
-        storage._len = frames  # the store's metadata, not torchrl's checkpoint, owns the length
-        self._storage = storage
+                rows["episode"][frames:] = -1
+        self._rows, self._storage = rows, _storage_over(rows, frames)
 
-    def _new_storage(self, capacity: int, example: TensorDictBase) -> tuple[str, LazyMemmapStorage]:
+    def _new_storage(self, capacity: int, example: TensorDictBase) -> tuple[str, TensorDictBase]:
+        """A new storage folder of ``capacity`` rows laid out like ``example``'s frames: its name
+        and its rows, every one marked unwritten (``episode == -1``)."""
         index = 0
         while self._storage_path("storage" if index == 0 else f"storage-{index}").exists():
             index += 1
         name = "storage" if index == 0 else f"storage-{index}"
-        storage = LazyMemmapStorage(capacity, scratch_dir=self._storage_path(name))
-        storage.set(0, example[0])  # lazily allocates every key for `capacity` frames
-        storage._storage["episode"].fill_(-1)  # marks unwritten rows (partial-tail detection)
-        storage._len = 0
-        return name, storage
+        # every key laid out for `capacity` frames, as a LazyMemmapStorage allocates itself
+        rows = (
+            example[0]
+            .clone()
+            .expand(capacity)
+            .memmap_like(prefix=self._storage_path(name), existsok=False)
+        )
+        rows["episode"].fill_(-1)  # marks unwritten rows (partial-tail detection)
+        return name, rows
 
     def _ensure_capacity(self, needed: int, example: TensorDictBase) -> None:
         if self._storage is not None and needed <= self.meta["capacity"]:
             return
         capacity = max(int(needed), 2 * int(self.meta["capacity"]))
-        name, storage = self._new_storage(capacity, example)
+        name, rows = self._new_storage(capacity, example)
+        storage = _storage_over(rows, 0)
         old = self._storage
         for start in range(0, self.frames, _CHUNK):
             stop = min(start + _CHUNK, self.frames)
@@ -368,7 +389,7 @@ class DemoStore:
             for k in self.frame_keys
         }
         _write_json_atomic(self.path / METADATA_FILE, self.meta)
-        self._storage = storage
+        self._rows, self._storage = rows, storage
         if previous is not None:
             shutil.rmtree(self._storage_path(previous), ignore_errors=True)
 
@@ -658,8 +679,7 @@ def collect_demos(
         >>> s["tasks"]["Door"]["success_rate"]
         1.0
     """
-    # registered names (ids accepted), each once, in the given order
-    tasks = list(
+    tasks = list(  # registered names (ids accepted), each once, in the given order
         dict.fromkeys(get_task(t).name for t in (task_names() if tasks is None else tasks))
     )
     if episodes_per_task < 1:
@@ -668,110 +688,222 @@ def collect_demos(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if not dry_run and out_dir is None:
         raise ValueError("collect_demos needs an out_dir (or dry_run=True)")
-    pixels = not dry_run
-    store = None if dry_run else DemoStore(out_dir, pixels_shape=(3, image_size, image_size))
-    if store is not None and store.discarded_frames:
-        logger.warning("discarded %d frames of a partial episode", store.discarded_frames)
-
-    def remaining(task: str) -> int:
-        if store is None:
-            return episodes_per_task
-        return max(0, episodes_per_task - store.task_counts().get(task, {}).get("episodes", 0))
-
-    todo = {t: remaining(t) for t in tasks}
-    dry_counts = {t: {"episodes": 0, "frames": 0, "attempts": 0, "failures": 0} for t in tasks}
-    env_frames = run_frames = run_episodes = steady_frames = 0
-    steady_time = 0.0
-    started = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=sum(todo.values()), unit="ep", desc="demos", dynamic_ncols=True)
-    try:
-        for task in tasks:
-            if todo[task] == 0:
-                continue
-            counts = dry_counts[task] if store is None else store.task_counts().get(task, {})
-            run_seed = _run_seed(seed, task, int(counts.get("attempts", 0)))
-            wanted = todo[task]
-            done = 0
-            last_arrival = 0.0
-            arrivals = 0
-            trajectories = _episodes(
-                task,
-                image_size=image_size,
-                pixels=pixels,
-                workers=workers,
-                seed=seed,
-                noise=noise,
-                run_seed=run_seed,
-                env_kwargs=dict(env_kwargs or {}),
-            )
-            with contextlib.closing(trajectories):  # shuts the collector down on any exit
-                for trajectory in trajectories:
-                    length = int(trajectory.shape[0])
-                    success = bool(trajectory["next", "success"].any())
-                    env_frames += length
-                    now = time.perf_counter()
-                    # the first episode of each worker pays the env start-up: count frames
-                    # and time from the arrival of the last of those on
-                    arrivals += 1
-                    if arrivals > workers:
-                        steady_frames += length
-                        steady_time += now - last_arrival
-                    last_arrival = now
-                    if store is None:
-                        c = dry_counts[task]
-                        c["attempts"] += 1
-                        c["frames"] += length
-                        c["episodes" if success else "failures"] += 1
-                        done += 1
-                    elif success:
-                        # room for every episode still wanted at its task's horizon
-                        hint = store.frames + sum(todo[t] * get_task(t).horizon for t in tasks)
-                        index = store.append(
-                            _frames_of(trajectory, pixels), task=task, capacity_hint=hint
-                        )
-                        todo[task] -= 1
-                        done += 1
-                        run_episodes += 1
-                        run_frames += length
-                        if on_commit is not None:
-                            on_commit(task, index)
-                    else:
-                        store.record_failure(task)
-                    if bar is not None:
-                        c = dry_counts[task] if store is None else store.task_counts()[task]
-                        rate = c["attempts"] and (c["attempts"] - c["failures"]) / c["attempts"]
-                        bar.set_postfix(
-                            task=task,
-                            ok=f"{rate:.0%}",
-                            fps=f"{env_frames / (time.perf_counter() - started):.0f}",
-                        )
-                        bar.update(1 if (success or store is None) else 0)
-                    if done >= wanted:
-                        break
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - started
-    if store is None:
-        per_task = dry_counts
-        run_episodes = sum(c["attempts"] for c in per_task.values())
-        run_frames = env_frames
+    sink: _DryRun | _Storing
+    if dry_run:
+        sink = _DryRun(tasks, episodes_per_task)
     else:
-        per_task = {t: store.task_counts().get(t, dict.fromkeys(dry_counts[t], 0)) for t in tasks}
-    summary: dict[str, Any] = {
+        store = DemoStore(out_dir, pixels_shape=(3, image_size, image_size))
+        sink = _Storing(store, tasks, episodes_per_task, on_commit=on_commit)
+    run = _Run(workers)
+    with _progress_bar(progress, total=sum(sink.todo.values())) as bar:
+        for task in tasks:
+            if sink.todo[task]:
+                trajectories = _episodes(
+                    task,
+                    image_size=image_size,
+                    pixels=sink.pixels,
+                    workers=workers,
+                    seed=seed,
+                    noise=noise,
+                    run_seed=_run_seed(seed, task, sink.counts(task)["attempts"]),
+                    env_kwargs=dict(env_kwargs or {}),
+                )
+                _collect_task(task, trajectories, sink, run, bar)
+    summary = _summary(
+        run,
+        {t: sink.counts(t) for t in tasks},
+        dry_run=dry_run,
+        image_size=image_size if sink.pixels else None,
+        seed=seed,
+        noise=noise,
+    )
+    sink.finish(summary)
+    return summary
+
+
+def _no_counts() -> dict[str, int]:
+    return {"episodes": 0, "frames": 0, "attempts": 0, "failures": 0}
+
+
+class _DryRun:
+    """Where a dry run's episodes go: counted per task (``episodes`` are the successes), never
+    stored; every episode counts toward the task's ``episodes_per_task``."""
+
+    pixels = False
+
+    def __init__(self, tasks: Sequence[str], episodes_per_task: int):
+        self.todo = dict.fromkeys(tasks, episodes_per_task)
+        self._counts = {t: _no_counts() for t in tasks}
+
+    def counts(self, task: str) -> dict[str, int]:
+        return self._counts[task]
+
+    def add(self, task: str, trajectory: TensorDictBase, success: bool) -> bool:
+        c = self._counts[task]
+        c["attempts"] += 1
+        c["frames"] += int(trajectory.shape[0])
+        c["episodes" if success else "failures"] += 1
+        return True
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        pass
+
+
+class _Storing:
+    """Where a collection's episodes go: successful ones appended to ``store`` (and counted
+    toward the task's ``episodes_per_task``), failed ones counted in its metadata."""
+
+    pixels = True
+
+    def __init__(
+        self,
+        store: DemoStore,
+        tasks: Sequence[str],
+        episodes_per_task: int,
+        *,
+        on_commit: Callable[[str, int], None] | None = None,
+    ):
+        if store.discarded_frames:
+            logger.warning("discarded %d frames of a partial episode", store.discarded_frames)
+        self.store = store
+        self.on_commit = on_commit
+        # episodes still wanted: tasks already holding enough are skipped, others topped up
+        self.todo = {t: max(0, episodes_per_task - self.counts(t)["episodes"]) for t in tasks}
+
+    def counts(self, task: str) -> dict[str, int]:
+        """The store's totals for ``task`` over every run."""
+        return self.store.task_counts().get(task, _no_counts())
+
+    def add(self, task: str, trajectory: TensorDictBase, success: bool) -> bool:
+        if not success:
+            self.store.record_failure(task)
+            return False
+        # room for every episode still wanted at its task's horizon
+        hint = self.store.frames + sum(n * get_task(t).horizon for t, n in self.todo.items())
+        index = self.store.append(
+            _frames_of(trajectory, self.pixels), task=task, capacity_hint=hint
+        )
+        self.todo[task] -= 1
+        if self.on_commit is not None:
+            self.on_commit(task, index)
+        return True
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        """Add the store's totals to ``summary``; record the run and write ``summary.json``."""
+        store = self.store
+        summary["store"] = {
+            "path": str(store.path),
+            "episodes": store.num_episodes,
+            "frames": store.frames,
+            "discarded_frames": store.discarded_frames,
+        }
+        store.record_run({k: v for k, v in summary.items() if k != "store"})
+        _write_json_atomic(store.path / "summary.json", summary)
+
+
+class _Run:
+    """Frame counts and timing of one collection run."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.started = time.perf_counter()
+        self.env_frames = 0  # simulated, failed episodes too
+        self.episodes = self.frames = 0  # kept (stored; a dry run: every episode)
+        self.steady_frames, self.steady_time = 0, 0.0
+        self._arrivals, self._last_arrival = 0, 0.0
+
+    def new_task(self) -> None:
+        """A task's collector starts (its workers pay the env start-up again)."""
+        self._arrivals, self._last_arrival = 0, 0.0
+
+    def arrived(self, length: int) -> None:
+        """An episode of ``length`` frames arrived. The first one of each worker pays the env
+        start-up: steady frames and time count from the arrival of the last of those on."""
+        self.env_frames += length
+        now = time.perf_counter()
+        self._arrivals += 1
+        if self._arrivals > self.workers:
+            self.steady_frames += length
+            self.steady_time += now - self._last_arrival
+        self._last_arrival = now
+
+    def kept(self, length: int) -> None:
+        self.episodes += 1
+        self.frames += length
+
+    def frames_per_s(self) -> float:
+        return self.env_frames / (time.perf_counter() - self.started)
+
+
+def _collect_task(
+    task: str,
+    trajectories: Iterable[TensorDictBase],
+    sink: _DryRun | _Storing,
+    run: _Run,
+    bar: Any,
+) -> None:
+    """Hand ``task``'s trajectories to ``sink`` until it kept the episodes it wanted."""
+    wanted, kept = sink.todo[task], 0
+    run.new_task()
+    with contextlib.closing(trajectories):  # shuts the collector down on any exit
+        for trajectory in trajectories:
+            length = int(trajectory.shape[0])
+            success = bool(trajectory["next", "success"].any())
+            run.arrived(length)
+            counted = sink.add(task, trajectory, success)
+            if counted:
+                run.kept(length)
+                kept += 1
+            if bar is not None:
+                _show_progress(bar, task, sink.counts(task), run, counted)
+            if kept >= wanted:
+                break
+
+
+@contextlib.contextmanager
+def _progress_bar(enabled: bool, total: int):
+    """A tqdm bar of ``total`` episodes (``None`` when not ``enabled``), closed on any exit."""
+    if not enabled:
+        yield None
+        return
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, unit="ep", desc="demos", dynamic_ncols=True)
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+def _show_progress(bar: Any, task: str, counts: dict[str, int], run: _Run, counted: bool) -> None:
+    rate = counts["attempts"] and (counts["attempts"] - counts["failures"]) / counts["attempts"]
+    bar.set_postfix(task=task, ok=f"{rate:.0%}", fps=f"{run.frames_per_s():.0f}")
+    bar.update(1 if counted else 0)
+
+
+def _summary(
+    run: _Run,
+    per_task: dict[str, dict[str, int]],
+    *,
+    dry_run: bool,
+    image_size: int | None,
+    seed: int,
+    noise: float,
+) -> dict[str, Any]:
+    """:func:`collect_demos`'s summary (without the store's totals)."""
+    wall = time.perf_counter() - run.started
+    return {
         "dry_run": bool(dry_run),
-        "episodes": run_episodes,
-        "frames": run_frames,
-        "env_frames": env_frames,
+        "episodes": run.episodes,
+        "frames": run.frames,
+        "env_frames": run.env_frames,
         "wall_time_s": round(wall, 3),
-        "frames_per_s": round(env_frames / wall, 2) if wall > 0 else math.nan,
-        "steady_frames_per_s": round(steady_frames / steady_time, 2) if steady_time else None,
-        "workers": workers,
-        "image_size": image_size if pixels else None,
+        "frames_per_s": round(run.env_frames / wall, 2) if wall > 0 else math.nan,
+        "steady_frames_per_s": round(run.steady_frames / run.steady_time, 2)
+        if run.steady_time
+        else None,
+        "workers": run.workers,
+        "image_size": image_size,
         "seed": seed,
         "noise": noise,
         "tasks": {
@@ -784,13 +916,3 @@ def collect_demos(
             for t, c in per_task.items()
         },
     }
-    if store is not None:
-        summary["store"] = {
-            "path": str(store.path),
-            "episodes": store.num_episodes,
-            "frames": store.frames,
-            "discarded_frames": store.discarded_frames,
-        }
-        store.record_run({k: v for k, v in summary.items() if k != "store"})
-        _write_json_atomic(store.path / "summary.json", summary)
-    return summary

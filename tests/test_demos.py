@@ -180,7 +180,7 @@ def test_interruption_mid_write_loses_only_that_episode(tmp_path, monkeypatch):
     store = DemoStore(tmp_path, readonly=True)
     assert store.discarded_frames == 0
     _check_episode_layout(store.storage.get(torch.arange(store.frames)), store.meta)
-    tail = store.storage._storage["episode"][store.frames :]
+    tail = store.rows["episode"][store.frames :]
     assert (tail == -1).all()
 
 
@@ -249,7 +249,7 @@ def test_sigkilled_collect_script_resumes_to_the_requested_count(tmp_path):
     store = DemoStore(out, readonly=True)
     data = store.storage.get(torch.arange(store.frames))
     _check_episode_layout(data, store.meta)
-    assert (store.storage._storage["episode"][store.frames :] == -1).all()
+    assert (store.rows["episode"][store.frames :] == -1).all()
     rb = load_demos(out, batch_size=32, slice_len=8, strict_length=True)
     _assert_slices_stay_in_episodes(rb, 8)
 
@@ -372,7 +372,7 @@ def test_readonly_store_never_writes_to_disk(tmp_path):
     for f in tmp_path.rglob("*.memmap"):
         f.chmod(0o444)
     ro = DemoStore(tmp_path, readonly=True)
-    ro.storage._storage["step"][0] = 99  # a copy-on-write page: the file keeps its value
+    ro.rows["step"][0] = 99  # a copy-on-write page: the file keeps its value
     assert DemoStore(tmp_path, readonly=True).storage.get(0)["step"] == 0
 
 
@@ -417,3 +417,15 @@ def test_collect_cli_flags_mirror_the_documented_options():
     )
     assert (opts.tasks, opts.episodes, opts.image_size, opts.workers) == (["Lift"], 3, 32, 2)
     assert opts.dry_run and not opts.progress and opts.noise == 0.0
+
+
+def test_collect_cli_defaults_are_collect_demos_defaults():
+    import inspect
+
+    script = _load_collect_script()
+    params = inspect.signature(collect_demos).parameters
+    defaults = script.CollectOptions()
+    names = {"episodes": "episodes_per_task"}  # flag -> collect_demos argument, where they differ
+    for flag in ("episodes", "image_size", "workers", "seed", "noise", "dry_run", "progress"):
+        assert getattr(defaults, flag) == params[names.get(flag, flag)].default, flag
+    assert params["tasks"].default is None and defaults.tasks == task_names()  # None: all
