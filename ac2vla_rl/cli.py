@@ -129,19 +129,19 @@ def options_parser(cls: type, description: str | None = None) -> argparse.Argume
     return parser
 
 
-def _build(cls: type, values: dict[str, Any]) -> Any:
+def _build(cls: type, values: dict[str, Any], default: Any = None) -> Any:
+    """An instance of ``cls`` from the flat parsed ``values``; fields without a value (left out
+    of the flags) keep ``default``'s (or the field's) value."""
     hints = _hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
+        value = getattr(default, f.name) if default is not None else _default(f)
         kind = hints[f.name]
         if dataclasses.is_dataclass(kind):
-            default = _default(f)
             skip = set(f.metadata.get("skip", ()))
-            sub = {g.name: getattr(default, g.name) for g in dataclasses.fields(kind)}
-            sub.update({k: v for k, v in values.items() if k in sub and k not in skip})
-            kwargs[f.name] = _build(kind, sub)
+            kwargs[f.name] = _build(kind, {k: v for k, v in values.items() if k not in skip}, value)
         else:
-            kwargs[f.name] = values[f.name]
+            kwargs[f.name] = values.get(f.name, value)
     return cls(**kwargs)
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "GATE_KEYS",
     "LAYER_MASK",
     "LAYER_PROBS",
+    "POLICY_MS",
     "P_CACHE",
     "ROUTE_KEYS",
     "TOKEN_MASK",
@@ -47,6 +48,9 @@ TOKEN_MASK = ("route", "token_mask")
 LAYER_MASK = ("route", "layer_mask")
 FLOPS = ("route", "flops")
 ROUTE_KEYS = (CACHE_REQUEST, CACHE_HIT, TOKEN_MASK, LAYER_MASK, FLOPS)
+
+#: the policy's wall time on the step in ms (ac2vla_rl.eval.TimedPolicy)
+POLICY_MS = ("timing", "policy_ms")
 
 #: the action-context keys the router reads (ActionContextTransform + StepCounter)
 CONTEXT_KEYS = ("prev_action", "action_delta_norm", "step_count")

@@ -2,5 +2,6 @@
 
 from ac2vla_rl.eval.blind import BlindPolicy
 from ac2vla_rl.eval.success import evaluate_success, make_eval_env, wilson_interval
+from ac2vla_rl.eval.timing import TimedPolicy
 
-__all__ = ["BlindPolicy", "evaluate_success", "make_eval_env", "wilson_interval"]
+__all__ = ["BlindPolicy", "TimedPolicy", "evaluate_success", "make_eval_env", "wilson_interval"]

@@ -24,7 +24,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
-from ac2vla_rl.keys import CACHE_HIT, CACHE_REQUEST, FLOPS, LAYER_MASK, TOKEN_MASK
+from ac2vla_rl.keys import CACHE_HIT, CACHE_REQUEST, FLOPS, LAYER_MASK, POLICY_MS, TOKEN_MASK
 
 __all__ = ["evaluate_success", "make_eval_env", "wilson_interval"]
 
@@ -94,7 +94,33 @@ def _route_stats(td: TensorDictBase) -> dict[str, float]:
         stats["tokens_kept"] = float(td[TOKEN_MASK].float().sum())
     if LAYER_MASK in keys:
         stats["layers_run"] = float(td[LAYER_MASK].float().sum())
+    if POLICY_MS in keys:
+        stats["latency_ms"] = float(td[POLICY_MS].double().sum())
     return stats
+
+
+class _ProgressBar:
+    """A tqdm bar of episodes with the running success rate (a no-op when off)."""
+
+    def __init__(self, progress: bool | str, total: int):
+        self.bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            label = progress if isinstance(progress, str) else "episodes"
+            self.bar = tqdm(total=total, desc=label)
+        self.done = self.successes = 0
+
+    def add(self, result: tuple[bool, int, dict[str, float]]) -> None:
+        self.done += 1
+        self.successes += bool(result[0])
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(success=f"{self.successes}/{self.done}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _run_episodes(
@@ -104,6 +130,7 @@ def _run_episodes(
     seed: int,
     env_options: dict[str, Any],
     threads: int | None = None,
+    on_episode: Callable[[tuple[bool, int, dict[str, float]]], None] | None = None,
 ) -> list[tuple[bool, int, dict[str, float]]]:
     """Episodes ``seed + i`` for ``i`` in ``indices``, gathered by one TorchRL ``Collector``.
 
@@ -139,6 +166,8 @@ def _run_episodes(
             td = next(batches)
             success = bool(td["next", "success"].any())
             out.append((success, int(td.shape[0]), _route_stats(td)))
+            if on_episode is not None:
+                on_episode(out[-1])
     finally:
         collector.shutdown()
         if not env.is_closed:
@@ -158,6 +187,7 @@ def evaluate_success(
     *,
     pixels: bool = True,
     env_kwargs: dict[str, Any] | None = None,
+    progress: bool | str = False,
 ) -> dict[str, Any]:
     """Run ``episodes`` closed-loop episodes of ``task`` and summarise their success.
 
@@ -176,6 +206,7 @@ def evaluate_success(
     Keyword Args:
         pixels: render images (``False`` for policies that do not look, e.g. in tests).
         env_kwargs: more ``RobosuiteEnv`` keyword arguments (``placement``, ...).
+        progress: a progress bar with the running success rate (a string labels it).
 
     Returns:
         ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
@@ -193,6 +224,8 @@ def evaluate_success(
           router requested reuse;
         - ``tokens_kept``: vision tokens kept per step (``("route", "token_mask")`` set
           entries; 0 on a cache hit);
+        - ``latency_ms``: the policy's wall time per step in ms (``("timing", "policy_ms")``,
+          written by :class:`~ac2vla_rl.eval.TimedPolicy`), a mean: cache-hit steps are short;
         - ``layers_run``: backbone layers executed per step (``("route", "layer_mask")`` set
           entries; 0 on a cache hit).
 
@@ -206,18 +239,25 @@ def evaluate_success(
     env_options.update(env_kwargs or {})
     start = time.perf_counter()
     indices = list(range(episodes))
+    bar = _ProgressBar(progress, episodes)
     if workers == 1:
-        results = _run_episodes(policy, task, indices, seed, env_options)
+        results = _run_episodes(policy, task, indices, seed, env_options, on_episode=bar.add)
     else:
-        blocks = [indices[k::workers] for k in range(workers) if indices[k::workers]]
-        with ProcessPoolExecutor(len(blocks), mp_context=get_context("spawn")) as pool:
-            futures = [
-                pool.submit(_run_episodes, policy, task, b, seed, env_options, 1) for b in blocks
-            ]
-            by_index = {}
-            for block, fut in zip(blocks, futures, strict=True):
-                by_index.update(zip(block, fut.result(), strict=True))
+        # blocks of a few episodes, so the bar moves while the workers run
+        size = max(1, math.ceil(episodes / (4 * workers)))
+        blocks = [indices[k : k + size] for k in range(0, episodes, size)]
+        by_index = {}
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futures = {
+                pool.submit(_run_episodes, policy, task, b, seed, env_options, 1): b for b in blocks
+            }
+            for fut in as_completed(futures):
+                res = fut.result()
+                by_index.update(zip(futures[fut], res, strict=True))
+                for r in res:
+                    bar.add(r)
         results = [by_index[i] for i in indices]
+    bar.close()
     successes = [r[0] for r in results]
     lengths = [r[1] for r in results]
     stats = [r[2] for r in results]

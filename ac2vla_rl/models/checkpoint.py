@@ -43,6 +43,7 @@ KINDS: dict[str, tuple[str, int, tuple[str, ...]]] = {
     "teacher": ("ac2vla_rl.dense_vla", 1, ()),
     "router": ("ac2vla_rl.router", 1, ("teacher",)),
     "bc_trainer": ("ac2vla_rl.dense_vla", 1, ("trainer", "metadata")),
+    "distill_trainer": ("ac2vla_rl.distill_trainer", 1, ("trainer", "metadata")),
 }
 
 

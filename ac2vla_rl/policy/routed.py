@@ -46,7 +46,7 @@ from ac2vla_rl.keys import CACHE, CONTEXT_KEYS, GATE_KEYS, ROUTE_KEYS
 from ac2vla_rl.models.cache import CacheState, cache_layout, vision_pool_stats
 from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig
-from ac2vla_rl.models.routed import RoutedVLA
+from ac2vla_rl.models.routed import RoutedStep, RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.vla import DenseVLA
@@ -318,7 +318,12 @@ class RoutedVLAPolicy(VLAPolicyBase):
         )
 
     @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def routed_step(
+        self, tensordict: TensorDictBase
+    ) -> tuple[RoutedStep, torch.Size, torch.device]:
+        """Algorithm 1 on the tensordict's observations, context and cache: the
+        :class:`~ac2vla_rl.models.routed.RoutedStep` (flat batch), the input's batch shape and
+        device (:meth:`forward` writes it with :meth:`write_step`)."""
         cfg = self.config
         dev = self.device
         px, proprio, task_id, lead, out_device = flatten_observation(tensordict, cfg, dev)
@@ -343,4 +348,9 @@ class RoutedVLAPolicy(VLAPolicyBase):
             generator=self.generator,
             ddim_steps=self.ddim_steps,
         )
+        return out, lead, out_device
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out, lead, out_device = self.routed_step(tensordict)
         return self.write_step(tensordict, out, lead, out_device)

@@ -1,0 +1,220 @@
+"""The student in training: the frozen teacher run under the router's gates, differentiably.
+
+At inference the routed policy compacts the sequence to the top-k vision tokens and runs only the
+layers :func:`~ac2vla_rl.models.layer_skip.bin_gate` keeps. In training the same decisions must
+pass gradients back to the router, so the student runs one of these relaxations (one named
+function each):
+
+- tokens:
+  - ``"scale"``: the paper's soft token scaling ``e' = p e`` on the full sequence
+    (:func:`~ac2vla_rl.models.compaction.soft_token_scale`, via
+    :meth:`~ac2vla_rl.models.routed.RoutedVLA.soft_z`);
+  - ``"soft"``: soft attention keys: every query weighs key ``j`` by ``p_j``
+    (:func:`keyweighted_attention`); ``p_j = 0`` removes token ``j`` exactly as pruning does;
+  - ``"st"`` (hard in the loop): the forward runs the hard ``TopKMask`` as key weights in
+    ``{0, 1}`` (numerically the compacted forward), the backward uses the soft key weights'
+    gradient (:func:`straight_through`), which is informative for pruned tokens too;
+- layers: ``"soft"`` (``h + alpha (F(h) - h)``, :func:`~ac2vla_rl.models.layer_skip.gated_residual`)
+  or ``"st"`` (the hard ``BinGate`` in the forward, ``alpha``'s gradient in the backward).
+
+Only the router receives gradients: the teacher is frozen (``requires_grad_(False)``) and the
+router reads detached inputs.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.distill.student import keyweighted_z
+    >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+    >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2,
+    ...                 image_size=32, text_encoder="hashed")
+    >>> teacher = DenseVLA(cfg).eval().requires_grad_(False)
+    >>> px = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    >>> V = teacher.encode_vision(px); E, mask = teacher.embed_text(torch.tensor([[0], [1]]))
+    >>> z = keyweighted_z(teacher, V, E, mask, torch.zeros(2, 9), torch.ones(2, 16), None)
+    >>> torch.allclose(z, teacher.backbone_forward(V, E, mask, torch.zeros(2, 9)), atol=1e-5)
+    True
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from ac2vla_rl.models.backbone import Attention, Block
+from ac2vla_rl.models.compaction import topk_mask
+from ac2vla_rl.models.layer_skip import bin_gate, gated_residual
+from ac2vla_rl.models.rope import RopeAngles, apply_rope
+from ac2vla_rl.models.routed import RoutedVLA
+from ac2vla_rl.models.routing import RoutingConfig
+from ac2vla_rl.models.vla import DenseVLA
+
+__all__ = [
+    "LAYER_RELAXATIONS",
+    "TOKEN_RELAXATIONS",
+    "StudentOut",
+    "keyweighted_attention",
+    "keyweighted_block",
+    "keyweighted_z",
+    "relaxed_layer_alpha",
+    "relaxed_token_weights",
+    "straight_through",
+    "student_forward",
+]
+
+TOKEN_RELAXATIONS = ("scale", "soft", "st")
+LAYER_RELAXATIONS = ("soft", "st")
+
+
+def straight_through(hard: torch.Tensor, soft: torch.Tensor) -> torch.Tensor:
+    """``hard`` in the forward, ``soft``'s gradient in the backward: ``hard + soft - sg(soft)``."""
+    return hard.to(soft.dtype) + soft - soft.detach()
+
+
+def keyweighted_attention(
+    attn: Attention, x: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
+) -> torch.Tensor:
+    """:class:`~ac2vla_rl.models.backbone.Attention` with multiplicative key weights ``m``
+    ``[B, S]``: ``w_ij = m_j exp(s_ij) / sum_k m_k exp(s_ik)``. With ``m`` in ``{0, 1}`` this is
+    the key-padding-masked attention (pruning the tokens with ``m_j = 0``), and it is
+    differentiable in ``m`` (also at ``m_j = 0``)."""
+    b, s, d = x.shape
+    q, k, v = attn.qkv(x).view(b, s, 3, attn.n_heads, d // attn.n_heads).unbind(2)
+    q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, S, Dh]
+    if angles is not None:
+        q, k = apply_rope(q, angles), apply_rope(k, angles)
+    scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    m = key_weights.to(scores.dtype)[:, None, None, :]
+    e = torch.exp(scores - scores.amax(-1, keepdim=True).detach()) * m
+    w = e / e.sum(-1, keepdim=True).clamp_min(1e-30)
+    return attn.proj((w @ v).transpose(1, 2).reshape(b, s, d))
+
+
+def keyweighted_block(
+    block: Block, h: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
+) -> torch.Tensor:
+    """One pre-norm :class:`~ac2vla_rl.models.backbone.Block` with :func:`keyweighted_attention`."""
+    h = h + keyweighted_attention(block.attn, block.ln1(h), angles, key_weights)
+    return h + block.mlp(block.ln2(h))
+
+
+def keyweighted_z(
+    teacher: DenseVLA,
+    V: torch.Tensor,
+    E: torch.Tensor,
+    text_mask: torch.Tensor | None,
+    proprio: torch.Tensor,
+    token_weights: torch.Tensor | None,
+    layer_alpha: torch.Tensor | None,
+) -> torch.Tensor:
+    """``z`` of the full-length sequence with vision-key weights ``token_weights`` ``[B, N_v]``
+    (None: all 1) and layer gates ``layer_alpha`` ``[B, L]`` (None: every layer), both
+    differentiable."""
+    tokens, positions, kpm = teacher.assemble(V, E, text_mask, proprio)
+    b, s = tokens.shape[:2]
+    m = torch.ones(b, s, device=tokens.device, dtype=tokens.dtype)
+    if kpm is not None:
+        m = m * kpm.to(m.dtype)
+    if token_weights is not None:
+        n_v = V.shape[1]
+        m = torch.cat((m[:, :n_v] * token_weights.to(m.dtype), m[:, n_v:]), dim=1)
+    angles = teacher.backbone.rope(positions, tokens.dtype)
+    h = tokens
+    for layer, block in enumerate(teacher.backbone.blocks):
+        f = keyweighted_block(block, h, angles, m)
+        h = f if layer_alpha is None else gated_residual(h, f, layer_alpha[:, layer])
+    return teacher.backbone.ln_f(h[:, -1])
+
+
+def relaxed_token_weights(
+    scores: torch.Tensor, routing: RoutingConfig, relaxation: str
+) -> torch.Tensor:
+    """Vision-key weights ``[B, N_v]`` for ``"soft"`` (the scores) or ``"st"`` (the hard
+    ``TopKMask`` forward, the scores' gradient backward)."""
+    if relaxation == "soft":
+        return scores
+    if relaxation == "st":
+        return straight_through(topk_mask(scores.detach(), routing.keep_ratio), scores)
+    raise ValueError(f"unknown token relaxation {relaxation!r}; accepted: soft, st")
+
+
+def relaxed_layer_alpha(
+    probs: torch.Tensor, routing: RoutingConfig, relaxation: str
+) -> torch.Tensor:
+    """Layer gates ``alpha`` ``[B, L]`` for ``"soft"`` (the probabilities) or ``"st"`` (the hard
+    ``BinGate`` forward with the routing's threshold and budget, the probabilities' gradient
+    backward)."""
+    if relaxation == "soft":
+        return probs
+    if relaxation == "st":
+        hard = bin_gate(
+            probs.detach(),
+            routing.layer_threshold,
+            max_skip=routing.max_layers_skipped,
+            num_skip=routing.num_layers_skipped,
+        )
+        return straight_through(hard, probs)
+    raise ValueError(f"unknown layer relaxation {relaxation!r}; accepted: {LAYER_RELAXATIONS}")
+
+
+class StudentOut(NamedTuple):
+    """The student's training forward: ``z`` ``[B, d]`` and the router's gates (``p_cache``
+    ``[B, 1]``, ``token_scores`` ``[B, N_v]``, ``layer_probs`` ``[B, L]``; None for an axis that
+    is off)."""
+
+    z: torch.Tensor
+    p_cache: torch.Tensor | None
+    token_scores: torch.Tensor | None
+    layer_probs: torch.Tensor | None
+
+
+def student_forward(
+    routed: RoutedVLA,
+    pixels: torch.Tensor,
+    proprio: torch.Tensor,
+    task_id: torch.Tensor,
+    prev_action: torch.Tensor,
+    step_count: torch.Tensor,
+    cue: torch.Tensor,
+    *,
+    token_relaxation: str = "st",
+    layer_relaxation: str = "st",
+) -> StudentOut:
+    """The router's gates for a batch of frames and the backbone's ``z`` under their relaxation
+    (module docstring); ``cue`` ``[B, C]`` is the cache cue recorded in closed loop."""
+    if token_relaxation not in TOKEN_RELAXATIONS:
+        raise ValueError(
+            f"unknown token relaxation {token_relaxation!r}; accepted: {TOKEN_RELAXATIONS}"
+        )
+    if layer_relaxation not in LAYER_RELAXATIONS:
+        raise ValueError(
+            f"unknown layer relaxation {layer_relaxation!r}; accepted: {LAYER_RELAXATIONS}"
+        )
+    if routed.router is None:
+        raise ValueError(f"method {routed.method!r} has no router to train")
+    t, axes = routed.teacher, routed.axes
+    with torch.no_grad():
+        V = t.encode_vision(pixels)
+        E, text_mask = t.embed_text(task_id)
+    out = routed.router(
+        V,
+        E,
+        text_mask,
+        prev_action,
+        step_count,
+        cue,
+        cache="cache" in axes,
+        tokens="tokens" in axes,
+        layers="layers" in axes,
+    )
+    alpha = None
+    if out.layer_probs is not None:
+        alpha = relaxed_layer_alpha(out.layer_probs, routed.routing, layer_relaxation)
+    if token_relaxation == "scale":
+        z = routed.soft_z(V, E, text_mask, proprio, out.token_scores, alpha)
+    else:
+        weights = None
+        if out.token_scores is not None:
+            weights = relaxed_token_weights(out.token_scores, routed.routing, token_relaxation)
+        z = keyweighted_z(t, V, E, text_mask, proprio, weights, alpha)
+    return StudentOut(z, out.p_cache, out.token_scores, out.layer_probs)
