@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 
-from ac2vla_rl.models.checkpoint import atomic_save, read_checkpoint
+from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
 from ac2vla_rl.models.vla import DenseVLA
 from ac2vla_rl.policy.dense import load_dense_vla
@@ -62,8 +62,6 @@ __all__ = [
 EPISODE_KEYS: tuple = ("episode", "episode_id", "episode_index", ("collector", "traj_ids"))
 #: episode ends, used when no episode index is stored
 END_KEY = ("next", "done")
-TRAIN_FORMAT = "ac2vla_rl.dense_vla"  # a trainer checkpoint is also a policy checkpoint
-TRAIN_VERSION = 1
 
 
 def chunk_indices(episode: torch.Tensor, chunk_len: int) -> torch.Tensor:
@@ -327,21 +325,19 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 def _save(path, model, opt, step, opts, history) -> None:
-    atomic_save(
-        {
-            "format": TRAIN_FORMAT,
-            "version": TRAIN_VERSION,
-            "config": model.config.to_dict(),
-            "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "metadata": {"trained_steps": step, "bc_options": opts.to_dict()},
-            "trainer": {
-                "step": step,
-                "optimizer": opt.state_dict(),
-                "rng": _rng_state(),
-                "history": history,
-            },
-        },
+    """Write the trainer checkpoint (a ``"bc_trainer"`` checkpoint, also a policy checkpoint)."""
+    save_checkpoint(
         path,
+        "bc_trainer",
+        config=model.config.to_dict(),
+        state_dict=model.state_dict(),
+        metadata={"trained_steps": step, "bc_options": opts.to_dict()},
+        trainer={
+            "step": step,
+            "optimizer": opt.state_dict(),
+            "rng": _rng_state(),
+            "history": history,
+        },
     )
 
 
@@ -409,52 +405,99 @@ def train_bc(
         (2, True)
     """
     opts = options or BCOptions()
-    ckpt = opts.checkpoint_path
-    saved = None
-    if resume and ckpt is not None and Path(ckpt).is_file():
-        saved = read_checkpoint(
-            ckpt, TRAIN_FORMAT, TRAIN_VERSION, ("config", "state_dict", "trainer", "metadata")
-        )
-        saved_cfg = VLAConfig.from_dict(dict(saved["config"]))
-        if config is not None and config != saved_cfg:
-            raise ValueError(f"cannot resume {ckpt!r}: its VLAConfig differs from the one given")
-        _check_options(saved["metadata"]["bc_options"], opts, ckpt)
-        config = saved_cfg
+    dataset, state = _initial_state(config, data, opts, instructions=instructions, resume=resume)
+    _train_steps(state, dataset, opts, evaluate)
+    state.model.eval()
+    return BCResult(state.model, max(state.start, opts.steps), state.history, opts.checkpoint_path)
+
+
+@dataclass
+class _TrainState:
+    """What a run trains from: the model, its optimizer, the first step and the history so far."""
+
+    model: DenseVLA
+    optimizer: torch.optim.Optimizer
+    start: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def _initial_state(
+    config: VLAConfig | None,
+    data: Any,
+    opts: BCOptions,
+    *,
+    instructions: Sequence[str] | None,
+    resume: bool,
+) -> tuple[BCDataset, _TrainState]:
+    """The dataset and the state to train from: the trainer checkpoint's when resuming
+    ``opts.checkpoint_path``, else a warm start from ``opts.init_from``, else a fresh model."""
+    saved = _trainer_checkpoint(opts, config) if resume else None
     warm = None
-    if saved is None and opts.init_from is not None:
+    if saved is not None:
+        config = VLAConfig.from_dict(dict(saved["config"]))
+    elif opts.init_from is not None:
         warm = _warm_start(opts.init_from, config)
         config = warm.config
     config = VLAConfig() if config is None else config
-    dataset = (
-        data
-        if isinstance(data, BCDataset)
-        else BCDataset.from_source(data, chunk_len=config.chunk_len)
-    )
-    if dataset.chunk_len != config.chunk_len:
-        raise ValueError(
-            f"the data's action chunks hold {dataset.chunk_len} actions; the model predicts "
-            f"chunk_len={config.chunk_len}"
-        )
-    start, history = 0, []
+    dataset = _dataset(data, config.chunk_len)
     if saved is not None:
-        model = DenseVLA(config, embed_text=False)
-        model.load_state_dict(saved["state_dict"])
-        model.to(opts.device)
-        opt = _make_optimizer(model, opts)
-        opt.load_state_dict(saved["trainer"]["optimizer"])
-        start = int(saved["trainer"]["step"])
-        history = list(saved["trainer"]["history"])
-        _set_rng_state(saved["trainer"]["rng"])
-    elif warm is not None:
-        torch.manual_seed(opts.seed)
+        return dataset, _resumed_state(saved, config, opts)
+    torch.manual_seed(opts.seed)
+    if warm is not None:
         model = warm.to(opts.device)
-        opt = _make_optimizer(model, opts)
     else:
-        torch.manual_seed(opts.seed)
         model = DenseVLA(config, instructions)
         model.set_proprio_stats(*dataset.proprio_stats())
         model.to(opts.device)
-        opt = _make_optimizer(model, opts)
+    return dataset, _TrainState(model, _make_optimizer(model, opts))
+
+
+def _trainer_checkpoint(opts: BCOptions, config: VLAConfig | None) -> dict[str, Any] | None:
+    """The trainer checkpoint at ``opts.checkpoint_path`` (None when there is none), checked
+    against ``config`` and the options that change the trajectory."""
+    path = opts.checkpoint_path
+    if path is None or not Path(path).is_file():
+        return None
+    saved = load_checkpoint(path, "bc_trainer")
+    if config is not None and config != VLAConfig.from_dict(dict(saved["config"])):
+        raise ValueError(f"cannot resume {path!r}: its VLAConfig differs from the one given")
+    _check_options(saved["metadata"]["bc_options"], opts, path)
+    return saved
+
+
+def _resumed_state(saved: dict[str, Any], config: VLAConfig, opts: BCOptions) -> _TrainState:
+    """Weights, optimizer, step, history and RNG states of a trainer checkpoint."""
+    model = DenseVLA(config, embed_text=False)
+    model.load_state_dict(saved["state_dict"])
+    model.to(opts.device)
+    opt = _make_optimizer(model, opts)
+    opt.load_state_dict(saved["trainer"]["optimizer"])
+    state = _TrainState(
+        model, opt, int(saved["trainer"]["step"]), list(saved["trainer"]["history"])
+    )
+    _set_rng_state(saved["trainer"]["rng"])
+    return state
+
+
+def _dataset(data: Any, chunk_len: int) -> BCDataset:
+    """``data`` as a :class:`BCDataset` whose action chunks hold ``chunk_len`` actions."""
+    dataset = (
+        data if isinstance(data, BCDataset) else BCDataset.from_source(data, chunk_len=chunk_len)
+    )
+    if dataset.chunk_len != chunk_len:
+        raise ValueError(
+            f"the data's action chunks hold {dataset.chunk_len} actions; the model predicts "
+            f"chunk_len={chunk_len}"
+        )
+    return dataset
+
+
+def _train_steps(
+    state: _TrainState, dataset: BCDataset, opts: BCOptions, evaluate: Callable | None
+) -> None:
+    """Steps ``state.start .. opts.steps - 1``: log, check and checkpoint as ``opts`` says."""
+    model, opt, history = state.model, state.optimizer, state.history
+    ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
     dev_type = torch.device(opts.device).type
@@ -463,10 +506,10 @@ def train_bc(
     if opts.progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=opts.steps, initial=start, desc="bc", dynamic_ncols=True)
+        bar = tqdm(total=opts.steps, initial=state.start, desc="bc", dynamic_ncols=True)
     n = len(dataset)
     t_last, samples = time.perf_counter(), 0
-    for step in range(start, opts.steps):
+    for step in range(state.start, opts.steps):
         gen = step_generator(opts.seed, step)
         if frame_weights is None:
             idx = torch.randint(0, n, (opts.batch_size,), generator=gen)
@@ -505,8 +548,6 @@ def train_bc(
             bar.update(1)
     if bar is not None:
         bar.close()
-    model.eval()
-    return BCResult(model, max(start, opts.steps), history, ckpt)
 
 
 def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:
