@@ -31,7 +31,7 @@ import math
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -206,55 +206,63 @@ class BCDataset:
         return p.mean(0), p.std(0)
 
 
+def _option(default: Any = MISSING, help: str = "", **kw: Any) -> Any:
+    """A documented option: ``help`` is the field's doc and its command-line help."""
+    return field(default=default, metadata={"help": help}, **kw)
+
+
 @dataclass
 class BCOptions:
-    """Behaviour-cloning options (``train/pretrain.py`` turns each field into a CLI flag)."""
+    """Behaviour-cloning options; each field's ``metadata["help"]`` documents it (and
+    ``train/pretrain.py`` turns each field into a command-line flag of that help)."""
 
-    #: optimisation steps in total
-    steps: int = 4000
-    #: samples per step
-    batch_size: int = 32
-    #: peak learning rate (AdamW)
-    lr: float = 3e-4
-    #: AdamW weight decay, on weight matrices only
-    weight_decay: float = 0.05
-    #: linear warm-up steps
-    warmup_steps: int = 200
-    #: final learning rate of the cosine decay, as a fraction of ``lr``
-    min_lr_ratio: float = 0.1
-    #: gradient-norm clipping (0 disables it)
-    grad_clip: float = 1.0
-    #: seed of the batches, augmentation and diffusion noise (and the model initialisation)
-    seed: int = 0
-    #: random-shift augmentation in pixels (0 disables it)
-    shift_pixels: int = 4
-    #: trainer checkpoint path (also a policy checkpoint); None saves nothing
-    checkpoint_path: str | None = None
-    #: save every this many steps (and at the end)
-    checkpoint_every: int = 500
-    #: closed-loop success check every this many steps (0 disables it)
-    eval_every: int = 0
-    #: tasks of the success check
-    eval_tasks: list[str] = field(default_factory=lambda: ["Lift"])
-    #: episodes per task of the success check
-    eval_episodes: int = 5
-    #: step limit of the success-check episodes (the task's horizon when None)
-    eval_max_steps: int | None = None
-    #: record the loss every this many steps
-    log_every: int = 10
-    #: show a tqdm progress bar
-    progress: bool = True
-    #: device to train on ("cpu", "cuda", ...); batches are drawn on the CPU and moved there
-    device: str = "cpu"
-    #: bfloat16 autocast of the forward pass (the loss and the optimizer stay float32); on
-    #: CPUs with AVX512-BF16 about 1.5-2x faster per step
-    amp: bool = False
-    #: warm start: a policy or trainer checkpoint whose config and weights the new run starts
-    #: from (a fresh optimizer and schedule; ignored when resuming ``checkpoint_path``)
-    init_from: str | None = None
-    #: sampling weight of each task id's frames, as a list indexed by task id (None: uniform
-    #: over frames); e.g. ``[2, 1, 1, 1]`` draws task 0's frames twice as often per frame
-    task_weights: list[float] | None = None
+    steps: int = _option(4000, "optimisation steps in total")
+    batch_size: int = _option(32, "samples per step")
+    lr: float = _option(3e-4, "peak learning rate (AdamW)")
+    weight_decay: float = _option(0.05, "AdamW weight decay, on weight matrices only")
+    warmup_steps: int = _option(200, "linear learning-rate warm-up steps")
+    min_lr_ratio: float = _option(
+        0.1, "final learning rate of the cosine decay, as a fraction of the peak lr"
+    )
+    grad_clip: float = _option(1.0, "gradient-norm clipping (0 disables it)")
+    seed: int = _option(
+        0, "seed of the batches, augmentation and diffusion noise (and the model initialisation)"
+    )
+    shift_pixels: int = _option(4, "random-shift augmentation in pixels (0 disables it)")
+    checkpoint_path: str | None = _option(
+        None, "resumable trainer checkpoint (also a policy checkpoint); none saves nothing"
+    )
+    checkpoint_every: int = _option(
+        250, "trainer checkpoint every this many steps (and at the end)"
+    )
+    eval_every: int = _option(0, "closed-loop success check every this many steps (0 disables it)")
+    eval_tasks: list[str] = _option(
+        help="tasks of the success check", default_factory=lambda: ["Lift"]
+    )
+    eval_episodes: int = _option(5, "episodes per task of the success check")
+    eval_max_steps: int | None = _option(
+        None, "step limit of the success-check episodes (none: the task's horizon)"
+    )
+    log_every: int = _option(10, "record the loss every this many steps")
+    progress: bool = _option(True, "show a tqdm progress bar")
+    device: str = _option(
+        "cpu", 'device to train on ("cpu", "cuda", ...); batches are drawn on the CPU, moved there'
+    )
+    amp: bool = _option(
+        False,
+        "bfloat16 autocast of the forward pass (the loss and the optimizer stay float32); on "
+        "CPUs with AVX512-BF16 about 1.5-2x faster per step",
+    )
+    init_from: str | None = _option(
+        None,
+        "warm start from this policy or trainer checkpoint: its config and weights, a fresh "
+        "optimizer and schedule (ignored when resuming the trainer checkpoint)",
+    )
+    task_weights: list[float] | None = _option(
+        None,
+        "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
+        "0's frames twice as often per frame (none: uniform over frames)",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""

@@ -214,8 +214,52 @@ def test_pretrain_flags_come_from_the_documented_dataclass():
     args = pretrain.parse_args(
         ["--steps", "10", "--eval-tasks", "Lift", "Door", "--threads", "none"]
     )
-    assert args.steps == 10 and args.eval_tasks == ["Lift", "Door"] and args.threads is None
-    assert args.batch_size == pretrain.PretrainArgs().batch_size
+    assert args.bc.steps == 10 and args.bc.eval_tasks == ["Lift", "Door"] and args.threads is None
+    assert args.bc.batch_size == pretrain.PretrainArgs().bc.batch_size
+
+
+def test_pretrain_keeps_every_flag_and_default_of_before_embedding_bc_options():
+    import dataclasses
+
+    args = pretrain.parse_args([])
+    values = {**dataclasses.asdict(args), **dataclasses.asdict(args.bc)}
+    # the flags train/pretrain.py had when PretrainArgs copied BCOptions' fields, and their
+    # defaults (--checkpoint-every was 250 in the script: BCOptions' default now)
+    before = {
+        "demos": "demos",
+        "out": "checkpoints/dense.pt",
+        "train_checkpoint": "checkpoints/dense.train.pt",
+        "text_encoder": "minilm",
+        "threads": 2,
+        "steps": 4000,
+        "batch_size": 32,
+        "lr": 3e-4,
+        "seed": 0,
+        "shift_pixels": 4,
+        "checkpoint_every": 250,
+        "eval_every": 0,
+        "eval_tasks": ["Lift"],
+        "eval_episodes": 5,
+        "device": "cpu",
+        "init_from": None,
+        "task_weights": None,
+        "amp": False,
+        "warmup_steps": 200,
+        "hash_frames": 2000,
+        "model": "{}",
+    }
+    assert {k: values[k] for k in before} == before
+    # the options train_bc gets: as the script built them by hand (the rest BCOptions' defaults)
+    assert args.bc == BCOptions(checkpoint_path="checkpoints/dense.train.pt", checkpoint_every=250)
+    given = pretrain.parse_args(
+        ["--train-checkpoint", "t.pt", "--checkpoint-every", "7", "--task-weights", "2", "1"]
+        + ["--amp", "--init-from", "a.pt", "--device", "cuda", "--warmup-steps", "5"]
+    )
+    assert given.bc.checkpoint_path == "t.pt" and given.bc.checkpoint_every == 7
+    assert given.bc.task_weights == [2.0, 1.0] and given.bc.amp and given.bc.init_from == "a.pt"
+    assert (given.bc.device, given.bc.warmup_steps) == ("cuda", 5)
+    with pytest.raises(SystemExit):  # the trainer checkpoint is --train-checkpoint only
+        pretrain.parse_args(["--checkpoint-path", "x.pt"])
 
 
 def test_docstring_examples_run():
