@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import pytest
 import torch
@@ -219,6 +220,16 @@ def test_flop_counter_agrees_with_analytic_estimate_within_10_percent(cfg):
         counted = measure_flops(vla, pixels, torch.zeros(1, 9), task, torch.Generator())
     analytic = dense_step_flops(cfg, n_text=n_text)["total"]
     assert abs(counted / analytic - 1) < 0.10
+
+
+def test_default_config_is_the_shipped_teachers_but_for_the_text_encoder():
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "dense_teacher.pt"
+    shipped = torch.load(path, weights_only=True)["config"]
+    assert shipped["text_encoder"] == "minilm"
+    assert VLAConfig(text_encoder="minilm") == VLAConfig.from_dict(shipped)
+    # the default needs no optional package: a default model builds offline
+    assert VLAConfig().text_encoder == "hashed"
+    DenseVLA(VLAConfig())
 
 
 def test_backbone_is_at_least_85_percent_of_default_dense_flops():

@@ -1,31 +1,42 @@
 """The dense VLA's configuration: one documented dataclass, stored as a plain dict in checkpoints.
 
-Default configuration and its arithmetic (2 CPU cores; ``benchmarks/dense_cost.py``)
------------------------------------------------------------------------------------
+Default configuration: the shipped teacher
+------------------------------------------
+``VLAConfig()`` is the configuration of ``checkpoints/dense_teacher.pt`` (model card:
+``checkpoints/README.md``) in every field but ``text_encoder``: the teacher's instruction table
+was built with ``"minilm"``; the default stays ``"hashed"`` so that ``DenseVLA(VLAConfig())``
+builds without the optional ``[text]`` extra (a checkpoint carries its instruction table, so
+loading one runs no text encoder).
+
 Sequence: 100 vision tokens (84 px, patch 8, 10 x 10; the 4-pixel remainder is cropped), up to
 ``max_text_tokens`` = 12 instruction tokens (MiniLM's ``[CLS] ... [SEP]`` of the longest
 registered instruction; shorter ones are padded, and slots padded in the whole batch are
 dropped), one proprio token and one cognition token: S <= 114.
 
-Backbone FLOPs per sample and step (2 FLOPs per multiply-add), d = 256, L = 8, MLP 4d, S = 114:
-    linear layers  24 d^2 S   = 24 * 65,536 * 114  = 179.3 MFLOP per layer
-    attention      4 S^2 d    =  4 * 12,996 * 256  =  13.3 MFLOP per layer
-    8 layers                                        ~ 1.54 GFLOP
+Analytic FLOPs per sample and dense step (2 FLOPs per multiply-add;
+:func:`~ac2vla_rl.models.dense_step_flops`), d = 192, L = 6 (6 heads of 32), MLP 4d, S = 114:
+    linear layers  24 d^2 S   = 24 * 36,864 * 114  = 100.9 MFLOP per layer
+    attention      4 S^2 d    =  4 * 12,996 * 192  =  10.0 MFLOP per layer
+    6 layers                                        ~ 665 MFLOP
 Action head (DiT, width 128, 1 block, 16 action tokens): ~ 6.5 MFLOP per denoising pass,
-8 DDIM passes plus conditioning ~ 55 MFLOP; vision patch embedding ~ 10 MFLOP. The backbone is
-~ 96% of a dense step's FLOPs (DESIGN.md asks >= 85%).
+8 DDIM passes plus conditioning ~ 54.5 MFLOP; vision patch embedding ~ 7.4 MFLOP; text and
+proprio projections ~ 1.8 MFLOP. A dense step is ~ 729 MFLOP, the backbone ~ 91% of it
+(DESIGN.md asks >= 85%).
 
-Training (behaviour cloning): ~ 3 x forward FLOPs x batch = 3 x ~ 1.6 GFLOP x 32 ~ 150 GFLOP
-per step; measured ~ 0.9 s per step at batch 32 on 2 idle cores (~ 165 GFLOP/s), i.e.
-~ 4,000 steps (~ 128k samples, ~ 4 passes over 300 demos of ~ 100 steps) per hour. The head is
-cheap, so each backbone pass trains it on ``head_repeats`` = 4 noise draws.
+Training (behaviour cloning): a sample costs one backbone pass and ``head_repeats`` = 4 head
+passes (the head is cheap, so each backbone pass trains it on 4 noise draws): analytically
+~ 0.70 GFLOP forward and ~ 3 x that with the backward, ~ 2.1 GFLOP per sample and ~ 67 GFLOP
+per step at batch 32 (``FlopCounterMode`` counts 0.69 and 2.09 GFLOP per sample over the four
+tasks' instructions). Measured (the model card's training table, 2 CPU cores): ~ 72 samples/s
+in float32 (~ 150 GFLOP/s; 8,000 steps in 64 min) and ~ 90 samples/s with bfloat16 autocast.
 
-Inference at batch 1, 2 threads (measured on a shared machine): backbone ~ 12.6 ms at 112
-tokens, head ~ 2.2 ms, vision ~ 0.15 ms, whole policy step ~ 15.6 ms. The head is one DiT block,
-not two: its 8 passes are bound by per-op overhead, not FLOPs (two blocks measured 3.4 ms,
-~ 21% of the step), and the router never shortens them (Amdahl), so the smaller head keeps the
-achievable speed-up higher. The backbone is compute-bound (~ 2-3 ms floor of per-op overhead),
-so pruning tokens and layers shows in wall-clock time.
+Inference at batch 1, 2 threads (measured, the model card's cost table: the shipped weights,
+``benchmarks/dense_cost.py``): vision ~ 0.23 ms, backbone ~ 6.5 ms, head ~ 3.1 ms, whole policy
+step ~ 10.2 ms; 3.18 M parameters. The backbone is 91% of the FLOPs but ~ 64% of the latency:
+the head's 8 passes are bound by per-op overhead, not FLOPs (~ 31% of the step for 7.5% of its
+FLOPs), and the router never shortens them (Amdahl), so the head stays one DiT block, which keeps
+the achievable speed-up higher. The backbone is compute-bound, so pruning tokens and layers shows
+in wall-clock time.
 """
 
 from __future__ import annotations
@@ -73,15 +84,16 @@ class VLAConfig:
     max_text_tokens: int = 12
     #: size of the frozen text encoder's token embeddings (MiniLM: 384)
     text_dim: int = 384
-    #: frozen text encoder used to build the instruction table: "hashed" or "minilm"
+    #: frozen text encoder used to build the instruction table: "hashed" or "minilm" (the
+    #: shipped teacher's; "hashed" by default, which needs no optional package)
     text_encoder: str = "hashed"
     # -- backbone -----------------------------------------------------------------------
     #: model width d
-    d_model: int = 256
+    d_model: int = 192
     #: number of transformer blocks L
-    n_layers: int = 8
+    n_layers: int = 6
     #: attention heads (``d_model // n_heads`` must be even, for RoPE)
-    n_heads: int = 8
+    n_heads: int = 6
     #: MLP hidden size as a multiple of ``d_model``
     mlp_ratio: int = 4
     #: RoPE frequency base
