@@ -21,6 +21,7 @@ from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, evaluate_success
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
+from ac2vla_rl.policy.routed import resolve_router
 
 
 @dataclass
@@ -44,7 +45,11 @@ class EvaluateOptions:
     )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
     router: str | None = field(
-        default=None, metadata={"help": "router checkpoint (none: an untrained router)"}
+        default="default",
+        metadata={
+            "help": "router checkpoint of the routed modes (default: the shipped router for "
+            "the shipped teacher; none: an untrained router)"
+        },
     )
     routing: RoutingConfig = field(
         default_factory=lambda: RoutingConfig(mode="dense"),
@@ -59,13 +64,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
     r = opts.routing
-    routed = r.mode != "dense" or opts.router is not None or r.method != "ac2"
+    router = resolve_router(opts.router, opts.checkpoint)
+    routed = r.mode != "dense" or r.method != "ac2" or opts.router not in (None, "default")
     if routed:
         # a router checkpoint brings its routing options; the flags given override them
         base = RoutedVLAPolicy.from_checkpoint(
             opts.checkpoint,
-            opts.router,
-            r if opts.router is None else None,
+            router,
+            r if router is None else None,
             ensemble=opts.ensemble,
             **explicit_options(EvaluateOptions, argv, r),
         )

@@ -37,6 +37,7 @@ import hashlib
 import json
 import os
 import warnings
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -58,7 +59,32 @@ __all__ = [
     "add_vision_pool_stats",
     "config_fingerprint",
     "load_router",
+    "resolve_router",
 ]
+
+
+def resolve_router(router: str | os.PathLike | None, teacher: str | os.PathLike) -> Path | None:
+    """The router file a ``router`` argument names: ``"default"`` is
+    :data:`ac2vla_rl.DEFAULT_ROUTER` when ``teacher`` is :data:`ac2vla_rl.DEFAULT_TEACHER` and
+    the file exists (else no router); None or ``"none"`` is no router (an untrained one); any
+    other value is a path.
+
+    Examples:
+        >>> import ac2vla_rl
+        >>> from ac2vla_rl.policy.routed import resolve_router
+        >>> resolve_router("none", ac2vla_rl.DEFAULT_TEACHER) is None
+        True
+        >>> resolve_router("default", "other_teacher.pt") is None
+        True
+    """
+    if router is None or str(router).lower() == "none":
+        return None
+    if str(router) == "default":
+        import ac2vla_rl
+
+        same = Path(teacher).resolve() == ac2vla_rl.DEFAULT_TEACHER.resolve()
+        return ac2vla_rl.DEFAULT_ROUTER if same and ac2vla_rl.DEFAULT_ROUTER.is_file() else None
+    return Path(router)
 
 
 def config_fingerprint(config: VLAConfig) -> str:
@@ -201,14 +227,15 @@ class RoutedVLAPolicy(VLAPolicyBase):
     def from_checkpoint(
         cls,
         teacher_path: str | os.PathLike,
-        router_path: str | os.PathLike | None = None,
+        router_path: str | os.PathLike | None = "default",
         routing: RoutingConfig | None = None,
         *,
         device: torch.device | str | None = None,
         **kwargs: Any,
     ) -> RoutedVLAPolicy:
         """The teacher from ``teacher_path`` and the router from ``router_path`` (an untrained
-        router when None).
+        router when None or ``"none"``; ``"default"``, the default, is the shipped router for
+        the shipped teacher and an untrained one otherwise: :func:`resolve_router`).
 
         The routing options are the router checkpoint's (defaults without one), replaced by
         ``routing`` when given, then by the :class:`~ac2vla_rl.models.routing.RoutingConfig`
@@ -225,6 +252,7 @@ class RoutedVLAPolicy(VLAPolicyBase):
         data = load_checkpoint(teacher_path, "teacher")
         teacher = dense_vla_from_dict(data, teacher_path)
         router, hash_stats, saved = None, None, None
+        router_path = resolve_router(router_path, teacher_path)
         if router_path is not None:
             router, meta = load_router(router_path, teacher.config)
             hash_stats = meta.get("hash")

@@ -27,6 +27,7 @@ import torch
 import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options
 from ac2vla_rl.models.routing import RoutingConfig
+from ac2vla_rl.policy.routed import resolve_router
 
 
 @dataclass
@@ -45,7 +46,13 @@ class RecordOptions:
     teacher: str = field(
         default=str(ac2vla_rl.DEFAULT_TEACHER), metadata={"help": "dense teacher checkpoint"}
     )
-    router: str | None = field(default=None, metadata={"help": "router checkpoint (routed modes)"})
+    router: str | None = field(
+        default="default",
+        metadata={
+            "help": "router checkpoint of the routed modes (default: the shipped router for "
+            "the shipped teacher; none: an untrained router)"
+        },
+    )
     routing: RoutingConfig = field(
         default_factory=RoutingConfig,
         metadata={
@@ -86,12 +93,13 @@ def main(argv: list[str] | None = None) -> dict:
         opts = parse_options(RecordOptions, argv[1:], description="record closed-loop episodes")
         torch.set_num_threads(opts.threads)
         overrides = explicit_options(RecordOptions, argv[1:], opts.routing)
+        router = resolve_router(opts.router, opts.teacher)
         policies = {
             mode: make_policy(
                 mode,
                 opts.teacher,
-                opts.router if mode != "dense" else None,
-                routing=opts.routing if opts.router is None else None,
+                router if mode != "dense" else None,
+                routing=opts.routing if router is None else None,
                 seed=opts.seed,
                 **overrides,
             )

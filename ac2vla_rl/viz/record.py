@@ -83,7 +83,7 @@ def _prefixes(methods: list[str]) -> list[str | None]:
 def make_policy(
     mode: str = "dense",
     teacher: str | os.PathLike = ac2vla_rl.DEFAULT_TEACHER,
-    router: str | os.PathLike | None = None,
+    router: str | os.PathLike | None = "default",
     *,
     routing: RoutingConfig | None = None,
     seed: int | None = 0,
@@ -94,7 +94,7 @@ def make_policy(
 
     ``"dense"`` loads :class:`~ac2vla_rl.policy.DenseVLAPolicy` from ``teacher``; the other modes
     load :class:`~ac2vla_rl.policy.RoutedVLAPolicy` from ``teacher`` and the ``router``
-    checkpoint, with ``routing`` (the router checkpoint's routing options when None) and then
+    checkpoint (``"default"``: the shipped router for the shipped teacher; None: untrained), with ``routing`` (the router checkpoint's routing options when None) and then
     the :class:`~ac2vla_rl.models.routing.RoutingConfig` fields in ``overrides``
     (``keep_ratio=``, ``tau_cache=``, ...).
 
@@ -108,7 +108,7 @@ def make_policy(
     """
     _check_mode(mode)
     if mode == "dense":
-        if router is not None:
+        if router not in (None, "default"):
             raise ValueError(
                 f"a router checkpoint ({str(router)!r}) needs a routed mode "
                 f"({', '.join(MODES[1:])}), not 'dense'"
