@@ -43,7 +43,8 @@ import torch
 
 from ac2vla_rl.models.backbone import Attention, Block
 from ac2vla_rl.models.compaction import topk_mask
-from ac2vla_rl.models.layer_skip import bin_gate, gated_residual
+from ac2vla_rl.models.layer_skip import gated_residual
+from ac2vla_rl.models.methods import routing_bin_gate
 from ac2vla_rl.models.rope import RopeAngles, apply_rope
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.routing import RoutingConfig
@@ -147,13 +148,7 @@ def relaxed_layer_alpha(
     if relaxation == "soft":
         return probs
     if relaxation == "st":
-        hard = bin_gate(
-            probs.detach(),
-            routing.layer_threshold,
-            max_skip=routing.max_layers_skipped,
-            num_skip=routing.num_layers_skipped,
-        )
-        return straight_through(hard, probs)
+        return straight_through(routing_bin_gate(probs.detach(), routing), probs)
     raise ValueError(f"unknown layer relaxation {relaxation!r}; accepted: {LAYER_RELAXATIONS}")
 
 

@@ -45,6 +45,7 @@ from ac2vla_rl.models.router import cache_cue
 if TYPE_CHECKING:
     from ac2vla_rl.models.cache import CacheState
     from ac2vla_rl.models.routed import CacheLookup, RoutedVLA
+    from ac2vla_rl.models.routing import RoutingConfig
 
 __all__ = [
     "BackboneOut",
@@ -57,6 +58,7 @@ __all__ = [
     "block_with_last_attention",
     "fastv_keep",
     "gate_source",
+    "routing_bin_gate",
 ]
 
 
@@ -177,10 +179,18 @@ class RouterGates(GateSource):
         return topk_mask(scores, routed.routing.keep_ratio)
 
     def layer_mask(self, routed, probs, n):
-        r = routed.routing
-        return bin_gate(
-            probs, r.layer_threshold, max_skip=r.max_layers_skipped, num_skip=r.num_layers_skipped
-        )
+        return routing_bin_gate(probs, routed.routing)
+
+
+def routing_bin_gate(probs: torch.Tensor, routing: RoutingConfig) -> torch.Tensor:
+    """``BinGate`` with the routing's threshold and layer budget (``max_layers_skipped``,
+    ``num_layers_skipped``): the execution mask ``[B, L]`` of layer probabilities ``[B, L]``."""
+    return bin_gate(
+        probs,
+        routing.layer_threshold,
+        max_skip=routing.max_layers_skipped,
+        num_skip=routing.num_layers_skipped,
+    )
 
 
 def block_with_last_attention(
