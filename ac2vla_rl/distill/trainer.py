@@ -124,6 +124,13 @@ class DistillOptions:
         default_factory=RoutingConfig, metadata={"help": "routing options of the student"}
     )
     hidden: int = field(default=128, metadata={"help": "router hidden width"})
+    position_bias: bool = field(
+        default=True,
+        metadata={
+            "help": "a new router's learned per-position token logits, initialised to keep "
+            "tokens spread over the image"
+        },
+    )
     init_router: str | None = field(
         default=None, metadata={"help": "start from this router checkpoint (none: a new one)"}
     )
@@ -232,7 +239,7 @@ def make_student(opts: DistillOptions) -> RoutedVLAPolicy:
         )
     else:
         torch.manual_seed(opts.seed)
-        rc = RouterConfig(hidden=opts.hidden)
+        rc = RouterConfig(hidden=opts.hidden, position_bias=opts.position_bias)
         policy = RoutedVLAPolicy.from_checkpoint(
             opts.teacher, None, device=opts.device, seed=opts.seed, router_config=rc, **overrides
         )

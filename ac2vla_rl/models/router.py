@@ -51,6 +51,7 @@ __all__ = [
     "layer_gates",
     "pool_text",
     "pool_vision",
+    "spread_order",
     "step_embedding",
     "token_keep_scores",
 ]
@@ -92,6 +93,13 @@ class RouterConfig:
     action_context: bool = True
     #: learnable weight gamma of the geometric prior g (initial value)
     prior_weight_init: float = 0.0
+    #: learned per-position token logits b_i added to the keep scores, initialised from a
+    #: farthest-point spread order (:func:`spread_order`), so that the first top-k keeps tokens
+    #: spread over the image (on Lift frames 40 spread tokens move z by half as much as the
+    #: top-40 of the cognition token's attention); False (no b_i) for the routers before it
+    position_bias: bool = False
+    #: the initial b_i run linearly from +scale (first in the spread order) to -scale (last)
+    position_bias_scale: float = 2.0
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -189,14 +197,44 @@ def cache_gate(logit: torch.Tensor, t_cache: float) -> torch.Tensor:
 
 
 def token_keep_scores(
-    v_proj: torch.Tensor, c_proj: torch.Tensor, prior: torch.Tensor, gamma: torch.Tensor
+    v_proj: torch.Tensor,
+    c_proj: torch.Tensor,
+    prior: torch.Tensor,
+    gamma: torch.Tensor,
+    position: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Eq. tok_score: ``sigmoid(<W_v v_i, W_c c> + gamma g_i)``, ``[B, N]``.
+    """Eq. tok_score: ``sigmoid(<W_v v_i, W_c c> + gamma g_i [+ b_i])``, ``[B, N]``.
 
     ``v_proj`` ``[B, N, r]`` = ``W_v v_i``; ``c_proj`` ``[B, r]`` = ``W_c c`` (already scaled by
-    ``1 / sqrt(r)`` in :class:`ActionPriorRouter`, which keeps the initial logits near 0).
+    ``1 / sqrt(r)`` in :class:`ActionPriorRouter`, which keeps the initial logits near 0);
+    ``position`` ``[N]`` the learned per-position logits ``b_i`` (``RouterConfig.position_bias``).
     """
-    return torch.sigmoid((v_proj @ c_proj[..., None])[..., 0] + gamma * prior)
+    logits = (v_proj @ c_proj[..., None])[..., 0] + gamma * prior
+    if position is not None:
+        logits = logits + position
+    return torch.sigmoid(logits)
+
+
+def spread_order(grid: int) -> torch.Tensor:
+    """The ``grid * grid`` patch indices in farthest-point order from the centre: every prefix of
+    it is spread evenly over the image.
+
+    Examples:
+        >>> from ac2vla_rl.models.router import spread_order
+        >>> order = spread_order(4)
+        >>> sorted(order.tolist()) == list(range(16)), order[:2].tolist()
+        (True, [5, 15])
+    """
+    rows, cols = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+    pts = torch.stack((rows, cols), -1).reshape(-1, 2).float()
+    centre = (grid - 1) / 2
+    order = [int(((pts - centre) ** 2).sum(-1).argmin())]
+    dist = ((pts - pts[order[0]]) ** 2).sum(-1)
+    for _ in range(grid * grid - 1):
+        nxt = int(dist.argmax())
+        order.append(nxt)
+        dist = torch.minimum(dist, ((pts - pts[nxt]) ** 2).sum(-1))
+    return torch.tensor(order)
 
 
 def layer_gates(logits: torch.Tensor) -> torch.Tensor:
@@ -253,6 +291,14 @@ class ActionPriorRouter(nn.Module):
         self.prior_weight = nn.Parameter(torch.tensor(float(cfg.prior_weight_init)))
         self.layer_head = nn.Linear(r, vla_config.n_layers)
         self.register_buffer("prior", geometric_prior(vla_config.grid), persistent=False)
+        self.position_logits = None
+        if cfg.position_bias:
+            n = vla_config.n_vision
+            init = torch.empty(n)
+            init[spread_order(vla_config.grid)] = torch.linspace(
+                cfg.position_bias_scale, -cfg.position_bias_scale, n
+            )
+            self.position_logits = nn.Parameter(init)
         with torch.no_grad():
             self.cache_head.bias.fill_(cfg.cache_bias_init)
             self.layer_head.weight.mul_(0.1)
@@ -298,7 +344,11 @@ class ActionPriorRouter(nn.Module):
         if tokens:
             c_proj = self.token_c(c) / math.sqrt(self.config.hidden)
             scores = token_keep_scores(
-                self.token_v(V.detach()), c_proj, self.prior, self.prior_weight
+                self.token_v(V.detach()),
+                c_proj,
+                self.prior,
+                self.prior_weight,
+                self.position_logits,
             )
         probs = layer_gates(self.layer_head(c)) if layers else None
         return RouterOutput(p_cache, scores, probs, c)
