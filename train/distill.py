@@ -8,8 +8,8 @@
 The default loads the shipped teacher, gathers 3 DAgger rounds of 600 Lift frames (the teacher
 acts in round 0, the routed student afterwards), trains the router 150 steps per round on pairs
 of consecutive frames, then runs 10 seeded Lift episodes (seeds 10000-10009) of the dense
-teacher and of the routed student at the default budgets (keep ratio 0.4, tau_cache 0.2, layers
-gated by the router). Every option is a flag (``--help``). The run folder (``--out``) receives
+teacher, of the routed student at the default budgets (keep ratio 0.4, tau_cache 0.2, layers
+gated by the router) and of an untrained router at the same budgets. Every option is a flag (``--help``). The run folder (``--out``) receives
 ``router.pt``, ``trainer.pt`` (resumable: rerun the same command after a crash), ``rounds/``,
 ``metrics.json``, ``summary.md``, ``loss.png`` and ``episodes.rrd`` (``rerun episodes.rrd``).
 """
@@ -19,10 +19,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import torch
+
 from ac2vla_rl.cli import parse_options
 from ac2vla_rl.distill import DistillOptions, distill
 from ac2vla_rl.distill.report import compare_closed_loop, record_episodes, write_report
-from ac2vla_rl.policy import DenseVLAPolicy
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 
 @dataclass
@@ -42,6 +44,10 @@ class DistillArgs:
         default=10_000, metadata={"help": "base seed of the evaluation (the teacher's reported)"}
     )
     eval_workers: int = field(default=2, metadata={"help": "evaluation worker processes"})
+    eval_untrained: bool = field(
+        default=True,
+        metadata={"help": "also evaluate an untrained router at the same routing options"},
+    )
     record: bool = field(
         default=True, metadata={"help": "write episodes.rrd: one episode per method"}
     )
@@ -59,8 +65,14 @@ def main(argv: list[str] | None = None) -> dict:
     policies = {"dense": dense, "routed": student}
     methods = {}
     if args.eval_episodes > 0:
+        evaluated = dict(policies)
+        if args.eval_untrained:
+            torch.manual_seed(opts.seed)
+            evaluated["untrained"] = RoutedVLAPolicy.from_checkpoint(
+                opts.teacher, None, opts.routing, seed=opts.seed, device=opts.device
+            )
         methods = compare_closed_loop(
-            policies,
+            evaluated,
             args.eval_tasks,
             args.eval_episodes,
             args.eval_seed,

@@ -8,8 +8,15 @@
 - :mod:`~ac2vla_rl.models.action_head`: :class:`DiT`, :class:`DiffusionActionHead`;
 - :mod:`~ac2vla_rl.models.ensemble`: :class:`AdaptiveEnsembler`;
 - :mod:`~ac2vla_rl.models.vla`: :class:`DenseVLA`;
-- :mod:`~ac2vla_rl.models.flops`: analytic and measured FLOPs per dense step;
-- :mod:`~ac2vla_rl.models.checkpoint`: atomic checkpoint writes, checked loads.
+- :mod:`~ac2vla_rl.models.flops`: analytic and measured FLOPs per dense and routed step;
+- :mod:`~ac2vla_rl.models.checkpoint`: one atomic save/load pair for every checkpoint kind;
+- :mod:`~ac2vla_rl.models.routing`: :class:`RoutingConfig`, the routing options;
+- :mod:`~ac2vla_rl.models.router`, :mod:`~ac2vla_rl.models.compaction`,
+  :mod:`~ac2vla_rl.models.layer_skip`, :mod:`~ac2vla_rl.models.cache`: the router and the
+  operators of Algorithm 1;
+- :mod:`~ac2vla_rl.models.methods`: the routing methods' gates (AC², visual-only, FastV-style,
+  visual-similarity cache, static layer drop);
+- :mod:`~ac2vla_rl.models.routed`: :class:`RoutedVLA`, Algorithm 1 over the frozen teacher.
 
 Examples:
     >>> from ac2vla_rl.models import DenseVLA, VLAConfig, dense_step_flops
@@ -31,6 +38,8 @@ from ac2vla_rl.models.flops import (
     vision_flops,
 )
 from ac2vla_rl.models.rope import RopeAngles, apply_rope, default_positions, rope_angles
+from ac2vla_rl.models.routed import RoutedVLA
+from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.text import TextEmbedder, embed_instructions
 from ac2vla_rl.models.vision import VisionEncoder
 from ac2vla_rl.models.vla import DenseVLA, registered_instructions
@@ -43,6 +52,8 @@ __all__ = [
     "DiT",
     "DiffusionActionHead",
     "RopeAngles",
+    "RoutedVLA",
+    "RoutingConfig",
     "TextEmbedder",
     "VLAConfig",
     "VisionEncoder",
