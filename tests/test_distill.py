@@ -352,3 +352,18 @@ def test_two_process_torchrun_equals_one_process(tmp_path):
     b = _router_state(Path(opts.out) / "router.pt")
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_two_gathering_workers_use_torchrls_multiprocess_collector(tmp_path):
+    from tensordict import TensorDict
+
+    warnings.simplefilter("ignore", UserWarning)
+    opts = _tiny_run_options(tmp_path, "w2", workers=2, rounds=1, frames_per_round=40)
+    distill(opts)
+    data = TensorDict.load_memmap(Path(opts.out) / "rounds" / "round_000")
+    assert data.shape == (40,)
+    ep, step = data["episode"], data["step_count"].reshape(-1)
+    new = torch.cat((torch.tensor([True]), ep[1:] != ep[:-1]))
+    assert (step[~new] == step[torch.nonzero(~new).reshape(-1) - 1] + 1).all()  # contiguous
+    assert len(set(ep.tolist())) == int(new.sum())  # one block per episode

@@ -170,6 +170,9 @@ def gather_round(
     from torchrl.collectors import Collector, MultiSyncCollector
 
     if workers > 1:
+        # the workers get the policy's weights through shared memory; passing them as file
+        # descriptors fails at spawn here ("bad value(s) in fds_to_keep")
+        torch.multiprocessing.set_sharing_strategy("file_system")
         per = -(-frames // workers)
         collector = MultiSyncCollector(
             [make_env] * workers,
