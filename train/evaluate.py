@@ -18,7 +18,7 @@ import torch
 import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options
 from ac2vla_rl.envs import task_names
-from ac2vla_rl.eval import BlindPolicy, evaluate_success
+from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.policy.routed import resolve_router
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         r = base.routing
     else:
         base = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
-    policy = BlindPolicy(base) if opts.blind else base
+    policy = TimedPolicy(BlindPolicy(base) if opts.blind else base)  # latency_ms per step
     image_size = base.config.image_size
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
     if routed:
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             image_size=image_size,
             workers=opts.workers,
             json_path=Path(opts.out_dir) / f"{task}_{tag}.json",
+            progress=f"{task} {tag}",
         )
         results[task] = res
         lo, hi = res["ci95"]
@@ -101,7 +102,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             f"{100 * res['success_rate']:.0f}% (95% CI {100 * lo:.0f}-{100 * hi:.0f}%), "
             f"mean length {res['mean_length']:.0f}, {res['wall_s']:.0f} s, "
             f"{res.get('flops_per_step', float('nan')) / 1e6:.0f} MFLOP/step, "
-            f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%",
+            f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%, "
+            f"{res.get('latency_ms', float('nan')):.2f} ms/step",
             flush=True,
         )
     print(json.dumps({t: r["success_rate"] for t, r in results.items()}))

@@ -197,7 +197,7 @@ class DistillOptions:
 
 
 #: options that may differ between a run and its resumption (they do not change the result)
-_RESUMABLE = {"progress", "threads", "workers", "checkpoint_every", "out"}
+_RESUMABLE = {"progress", "threads", "workers", "checkpoint_every", "out", "device"}
 
 
 @dataclass
@@ -392,6 +392,10 @@ def distill(opts: DistillOptions) -> DistillResult:
     """Run the distillation described by ``opts`` (module docstring) and return the student."""
     start = time.perf_counter()
     rank, world = _world()
+    if world > 1 and opts.device == "cuda":  # one GPU per process
+        opts = DistillOptions.from_dict(
+            {**opts.to_dict(), "device": f"cuda:{os.environ.get('LOCAL_RANK', 0)}"}
+        )
     if opts.threads is not None:
         torch.set_num_threads(opts.threads)
     out = Path(opts.out)

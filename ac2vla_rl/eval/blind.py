@@ -13,10 +13,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from ac2vla_rl.eval.wrapper import PolicyWrapper
+
 __all__ = ["BlindPolicy"]
 
 
-class BlindPolicy(TensorDictModuleBase):
+class BlindPolicy(PolicyWrapper):
     """Wraps a TensorDict policy so that it sees all-zero images.
 
     Keys: reads what the wrapped policy reads (``pixels`` and ``pixels_wrist`` replaced by
@@ -41,25 +43,8 @@ class BlindPolicy(TensorDictModuleBase):
     def __init__(
         self, policy: TensorDictModuleBase, image_keys: Sequence[str] = ("pixels", "pixels_wrist")
     ) -> None:
-        super().__init__()
-        self.policy = policy
+        super().__init__(policy)
         self.image_keys = tuple(image_keys)
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
-
-    def reset_noise(self, seed: int | None) -> None:
-        """Forwarded to the wrapped policy (``evaluate_success`` reseeds it per episode)."""
-        if hasattr(self.policy, "reset_noise"):
-            self.policy.reset_noise(seed)
-
-    @property
-    def needs_cache(self) -> bool:
-        """The wrapped policy's (a routed policy reusing features needs the cache state)."""
-        return bool(getattr(self.policy, "needs_cache", False))
-
-    def cache_transform(self):
-        """The wrapped policy's cache transform."""
-        return self.policy.cache_transform()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         blind = tensordict.copy()  # shallow: replacing entries leaves the caller's alone

@@ -14,18 +14,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
+from ac2vla_rl.eval.wrapper import PolicyWrapper
 from ac2vla_rl.keys import POLICY_MS
 
 __all__ = ["TimedPolicy"]
 
 
-class TimedPolicy(TensorDictModuleBase):
+class TimedPolicy(PolicyWrapper):
     """Wraps a policy and writes its wall time on each call, in ms, as ``("timing",
     "policy_ms")`` ``[*B, 1]`` (every env of a batched call gets the call's time). On a CUDA
     device the time includes a synchronisation, so it is the step's real latency.
@@ -36,10 +35,8 @@ class TimedPolicy(TensorDictModuleBase):
     """
 
     def __init__(self, policy: Callable[[TensorDictBase], TensorDictBase]):
-        super().__init__()
-        self.policy = policy
-        self.in_keys = list(getattr(policy, "in_keys", []))
-        self.out_keys = [*getattr(policy, "out_keys", ["action"]), POLICY_MS]
+        super().__init__(policy)
+        self.out_keys = [*self.out_keys, POLICY_MS]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         cuda = torch.cuda.is_available() and str(getattr(self.policy, "device", "cpu")) != "cpu"
@@ -50,18 +47,3 @@ class TimedPolicy(TensorDictModuleBase):
         ms = 1000.0 * (time.perf_counter() - t0)
         out.set(POLICY_MS, torch.full((*out.batch_size, 1), ms, dtype=torch.float64))
         return out
-
-    @property
-    def needs_cache(self) -> bool:
-        return bool(getattr(self.policy, "needs_cache", False))
-
-    def cache_transform(self):
-        return self.policy.cache_transform()
-
-    def reset_noise(self, seed: int | None) -> None:
-        if hasattr(self.policy, "reset_noise"):
-            self.policy.reset_noise(seed)
-
-    @property
-    def config(self) -> Any:
-        return self.policy.config
