@@ -187,21 +187,11 @@ def student_forward(
         )
     if routed.router is None:
         raise ValueError(f"method {routed.method!r} has no router to train")
-    t, axes = routed.teacher, routed.axes
+    t = routed.teacher
     with torch.no_grad():
         V = t.encode_vision(pixels)
         E, text_mask = t.embed_text(task_id)
-    out = routed.router(
-        V,
-        E,
-        text_mask,
-        prev_action,
-        step_count,
-        cue,
-        cache="cache" in axes,
-        tokens="tokens" in axes,
-        layers="layers" in axes,
-    )
+    out = routed.route(V, E, text_mask, prev_action, step_count, cue)
     alpha = None
     if out.layer_probs is not None:
         alpha = relaxed_layer_alpha(out.layer_probs, routed.routing, layer_relaxation)

@@ -161,18 +161,7 @@ class RouterGates(GateSource):
                 cache.requests,
                 lookup.hit,
             )
-        axes = routed.axes
-        out = routed.router(
-            V,
-            E,
-            text_mask,
-            prev_action,
-            step_count,
-            cue,
-            cache="cache" in axes,
-            tokens="tokens" in axes,
-            layers="layers" in axes,
-        )
+        out = routed.route(V, E, text_mask, prev_action, step_count, cue)
         return Gates(out.p_cache, out.token_scores, out.layer_probs, cue)
 
     def token_mask(self, routed, scores):

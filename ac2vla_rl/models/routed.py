@@ -66,7 +66,7 @@ from ac2vla_rl.models.flops import (
 )
 from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.methods import gate_source
-from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig
+from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, RouterOutput
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.vla import DenseVLA
 
@@ -271,6 +271,29 @@ class RoutedVLA(nn.Module):
         return self._fixed_flops_cache[ddim_steps]
 
     # -- Algorithm 1's parts ------------------------------------------------------------
+    def route(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        prev_action: torch.Tensor,
+        step_count: torch.Tensor,
+        cue: torch.Tensor,
+    ) -> RouterOutput:
+        """Lines 4-5: the router's gates, with the heads of the axes that are on."""
+        axes = self.axes
+        return self.router(
+            V,
+            E,
+            text_mask,
+            prev_action,
+            step_count,
+            cue,
+            cache="cache" in axes,
+            tokens="tokens" in axes,
+            layers="layers" in axes,
+        )
+
     def lookup(self, V: torch.Tensor, key_norm: torch.Tensor, cache: CacheState) -> CacheLookup:
         """Lines 7-9: ``v_bar = MeanPool(V)``, ``k = (Quant(||Delta a||), Hash(v_bar))`` and
         ``C.Get(k)`` in each env's cache."""
