@@ -33,7 +33,6 @@ Examples:
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -560,15 +559,3 @@ def _make_gather_env(task, image_size, max_steps, slots, dim):
     env = make_eval_env(task, image_size=image_size, max_steps=max_steps)
     env.append_transform(CognitionCacheTransform(slots=slots, feature_dim=dim))
     return env
-
-
-def read_history(path: str | os.PathLike) -> list[dict[str, float]]:
-    """The loss history stored in a run's ``trainer.pt``."""
-    return list(load_checkpoint(path, "distill_trainer")["trainer"]["history"])
-
-
-def write_json(path: Path, data: Any) -> None:
-    """JSON, atomically."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float))
-    os.replace(tmp, path)
