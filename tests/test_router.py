@@ -646,7 +646,7 @@ def test_evaluate_flags_override_a_router_checkpoints_routing_options(tmp_path, 
     built = {}
 
     def fake_evaluate(policy, task, **kw):
-        built["routing"] = policy.routing
+        built["routing"] = policy.policy.routing  # evaluate.py wraps it in TimedPolicy
         return {
             "successes": 0,
             "episodes": 0,
