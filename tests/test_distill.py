@@ -16,7 +16,14 @@ import torch
 from tensordict import TensorDict
 
 from ac2vla_rl.distill import losses
-from ac2vla_rl.distill.gather import CUE, Z_TEACHER, DAggerPolicy, make_replay_buffer
+from ac2vla_rl.distill.gather import (
+    CACHE_AVAILABLE,
+    CUE,
+    Z_CACHED,
+    Z_TEACHER,
+    DAggerPolicy,
+    make_replay_buffer,
+)
 from ac2vla_rl.distill.losses import (
     LossWeights,
     action_distill_loss,
@@ -31,6 +38,7 @@ from ac2vla_rl.distill.losses import (
 from ac2vla_rl.distill.student import keyweighted_z, relaxed_layer_alpha, student_forward
 from ac2vla_rl.distill.trainer import DistillOptions, distill, train_step
 from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models.cache import CacheState
 from ac2vla_rl.models.compaction import topk_mask
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.routing import RoutingConfig
@@ -68,6 +76,8 @@ def frames(n: int, cfg: VLAConfig, seed: int = 0) -> TensorDict:
             "step_count": torch.arange(n)[:, None],
             CUE: torch.rand(n, 12, generator=g),
             Z_TEACHER: torch.randn(n, cfg.d_model, generator=g),
+            CACHE_AVAILABLE: torch.rand(n, 1, generator=g) < 0.5,
+            Z_CACHED: torch.randn(n, cfg.d_model, generator=g),
             "episode": torch.arange(n) // 4,
         },
         [n],
@@ -147,10 +157,14 @@ def test_training_leaves_the_teacher_bit_identical():
 
 
 # -- the relaxations ---------------------------------------------------------------------
-def test_hard_in_the_loop_forward_equals_the_routed_inference_forward():
+@pytest.mark.parametrize("weighting", ["none", "cells"])
+def test_hard_in_the_loop_forward_equals_the_routed_inference_forward(weighting):
+    from ac2vla_rl.distill.student import relaxed_token_weights
+
     torch.manual_seed(0)
     teacher = DenseVLA(VLAConfig(**TINY)).double().eval()
-    routed = RoutedVLA(teacher, routing=RoutingConfig(keep_ratio=0.3, num_layers_skipped=1))
+    routing = RoutingConfig(keep_ratio=0.3, num_layers_skipped=1, token_weighting=weighting)
+    routed = RoutedVLA(teacher, routing=routing)
     td = frames(3, teacher.config)
     V = teacher.encode_vision(td["pixels"]).double()
     E, mask = teacher.embed_text(td["task_id"])
@@ -159,12 +173,17 @@ def test_hard_in_the_loop_forward_equals_the_routed_inference_forward():
     probs = torch.rand(3, teacher.config.n_layers, dtype=torch.float64, requires_grad=True)
     keep = topk_mask(scores.detach(), 0.3)
     alpha = relaxed_layer_alpha(probs, routed.routing, "st")
-    weights = keep.double() + scores - scores.detach()
+    weights = relaxed_token_weights(scores, routing, "st")
+    if weighting == "none":
+        torch.testing.assert_close(weights, keep.double() + scores - scores.detach())
+    else:  # kept keys weigh their cell sizes, which sum to the full token count
+        assert float(weights.detach().sum(-1).min()) == teacher.config.n_vision
     z_train = keyweighted_z(teacher, V, E, mask, proprio, weights, alpha)
     lmask = alpha.detach().bool()
     z_infer, _ = routed.backbone_z(V, E, mask, proprio, keep, lmask)
     torch.testing.assert_close(z_train, z_infer, atol=1e-10, rtol=0)
-    z_train.sum().backward()
+    # a weighted sum: the plain sum of a LayerNorm output with unit weights is a constant
+    (z_train * torch.randn(z_train.shape, dtype=z_train.dtype)).sum().backward()
     assert scores.grad[~keep].abs().sum() > 0  # pruned tokens get a gradient too
     assert probs.grad.abs().sum() > 0
 
@@ -203,6 +222,42 @@ def test_dagger_policy_labels_with_the_teacher_and_mixes_actions_per_episode():
     assert not DAggerPolicy(student, beta=0.0)(td.clone())["distill", "teacher_acts"].any()
     with pytest.raises(ValueError, match="beta"):
         DAggerPolicy(student, beta=1.5)
+
+
+def test_dagger_policy_records_the_students_cache_lookup():
+    teacher = tiny_teacher()
+    student = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
+    td = frames(1, teacher.config).exclude(CUE, Z_TEACHER, CACHE_AVAILABLE, Z_CACHED, "episode")
+    td["action_delta_norm"] = torch.zeros(1, 1)
+    td["is_init"] = torch.ones(1, 1, dtype=torch.bool)
+    names = ("z", "key", "valid", "age", "hits", "requests")
+    for name, value in zip(names, CacheState.empty(1, 4, 32), strict=True):
+        td["cache", name] = value
+    dagger = DAggerPolicy(student, beta=1.0, seed=0)
+    first = dagger(td.clone())
+    assert not first[CACHE_AVAILABLE].any() and not first[Z_CACHED].any()
+    for name in names:
+        td["cache", name] = first["next", "cache", name]
+    td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+    second = dagger(td.clone())  # the same observation: its key is in the cache
+    assert second[CACHE_AVAILABLE].all()
+    torch.testing.assert_close(second[Z_CACHED], first["next", "cache", "z"][:, 0])
+
+
+@pytest.mark.parametrize("cached", ["fresh", "far"])
+def test_reuse_labels_judge_the_cached_feature_where_one_was_available(cached):
+    teacher = tiny_teacher()
+    policy = RoutedVLAPolicy(teacher, seed=0)
+    pairs = frames(4, teacher.config).reshape(2, 2)
+    pairs[CACHE_AVAILABLE] = torch.ones(2, 2, 1, dtype=torch.bool)
+    # "fresh": the cached feature is the frame's own teacher feature (a perfect reuse);
+    # "far": a feature far from it (the previous frame's fresh z is not what is judged)
+    z_now = pairs[Z_TEACHER][:, 1]
+    pairs[Z_CACHED] = torch.stack((z_now, z_now if cached == "fresh" else z_now + 50.0), 1)
+    opts = DistillOptions(batch_pairs=2, reuse_tolerance=1e-4)
+    _, stats = train_step(policy, pairs, opts, torch.Generator().manual_seed(0))
+    assert stats["available"] == 1.0
+    assert stats["good_reuse"] == (1.0 if cached == "fresh" else 0.0)
 
 
 def test_replay_buffer_draws_consecutive_frames_of_one_episode():

@@ -384,6 +384,59 @@ def test_lru_cache_refreshes_hits_and_evicts_the_oldest():
     assert h1.item() and z1.tolist() == [[1.0] * d]
 
 
+@pytest.mark.parametrize("max_age", [None, 1, 2])
+def test_cache_max_age_bounds_how_long_a_cached_feature_is_reused(max_age):
+    # the same observation at every step: the key always matches, so only the age limit
+    # forces a recompute (None: every step after the first hits, the LRU refresh keeps it)
+    pol = RoutedVLAPolicy(
+        tiny_teacher(), mode="cache", tau_cache=0.0, seed=0, cache_max_age=max_age
+    )
+    td = obs(1)
+    for name, value in zip(CACHE, CacheState.empty(1, 4, 32), strict=True):
+        td["cache", name] = value
+    hits, zs = [], []
+    for _ in range(7):
+        out = pol(td.clone())
+        hits.append(bool(out["route", "cache_hit"].item()))
+        zs.append(out["next", "cache", "z"][0].clone())
+        for name in CACHE:
+            td["cache", name] = out["next", "cache", name]
+    if max_age is None:
+        assert hits == [False] + [True] * 6
+    else:  # a z serves max_age steps after the one that computed it, then it is recomputed
+        period = [False] + [True] * max_age
+        assert hits == (period * 7)[:7]
+        # the expired entry is overwritten in place: one slot holds the key
+        assert int(out["next", "cache", "valid"].sum()) == 1
+
+
+def test_fresh_entries_expire_at_max_age_and_writes_replace_the_expired_key():
+    valid = torch.tensor([[True, True, False]])
+    age = torch.tensor([[0, 3, 0]])
+    from ac2vla_rl.models.cache import fresh_entries
+
+    assert torch.equal(fresh_entries(valid, age, None), valid)
+    assert fresh_entries(valid, age, 3).tolist() == [[True, False, False]]
+    key = torch.tensor([[[0, 1], [0, 2], [0, 0]]])
+    z = torch.zeros(1, 3, 2)
+    # key 2 expired: its rewrite goes into its own slot, not the free one, and is not refreshed
+    out = cache_update(
+        z,
+        key,
+        valid,
+        age,
+        torch.tensor([[0, 2]]),
+        torch.ones(1, 2),
+        hit_slot=torch.tensor([-1]),
+        write=torch.tensor([True]),
+        refresh_hits=False,
+    )
+    assert out[2].tolist() == [[True, True, False]] and out[3].tolist() == [[1, 0, 0]]
+    assert out[0][0, 1].tolist() == [1.0, 1.0]
+    with pytest.raises(ValueError, match="cache_max_age"):
+        RoutedVLAPolicy(tiny_teacher(), mode="cache", cache_max_age=0)
+
+
 def test_cache_key_joins_quantised_delta_and_vision_hash():
     proj = hash_projection(8, 12, seed=0)
     v = torch.randn(3, 8)

@@ -45,10 +45,12 @@ from ac2vla_rl.policy.base import episode_starts, flatten_observation
 from ac2vla_rl.policy.routed import RoutedVLAPolicy
 
 __all__ = [
+    "CACHE_AVAILABLE",
     "CUE",
     "DAggerPolicy",
     "FRAME_KEYS",
     "TEACHER_ACTS",
+    "Z_CACHED",
     "Z_TEACHER",
     "demo_frames",
     "gather_round",
@@ -61,6 +63,10 @@ Z_TEACHER = ("distill", "z_teacher")
 CUE = ("distill", "cue")
 #: whether the teacher's action was executed on the frame
 TEACHER_ACTS = ("distill", "teacher_acts")
+#: whether the frame's cache key was in the student's cache (a reuse was possible)
+CACHE_AVAILABLE = ("distill", "cache_available")
+#: the student's cached feature for that key (zeros where none): what a reuse would give
+Z_CACHED = ("distill", "z_cached")
 #: what a stored frame holds (plus ``"episode"``)
 FRAME_KEYS = (
     "pixels",
@@ -71,6 +77,8 @@ FRAME_KEYS = (
     Z_TEACHER,
     CUE,
     TEACHER_ACTS,
+    CACHE_AVAILABLE,
+    Z_CACHED,
 )
 
 
@@ -88,8 +96,10 @@ class DAggerPolicy(TensorDictModuleBase):
         seed: seeds the per-episode draws and the teacher's DDIM noise.
 
     Keys: in as :class:`~ac2vla_rl.policy.RoutedVLAPolicy` plus ``is_init``; out its keys plus
-    ``("distill", "z_teacher")`` ``[*B, d]``, ``("distill", "cue")`` ``[*B, C]`` and
-    ``("distill", "teacher_acts")`` bool ``[*B, 1]``.
+    ``("distill", "z_teacher")`` ``[*B, d]``, ``("distill", "cue")`` ``[*B, C]``,
+    ``("distill", "teacher_acts")`` bool ``[*B, 1]``, ``("distill", "cache_available")`` bool
+    ``[*B, 1]`` and ``("distill", "z_cached")`` ``[*B, d]`` (the student's cache lookup: whether
+    the key was there and its feature, what a reuse would have given).
     """
 
     def __init__(self, student: RoutedVLAPolicy, *, beta: float = 1.0, seed: int = 0):
@@ -99,7 +109,14 @@ class DAggerPolicy(TensorDictModuleBase):
         self.student = student
         self.beta = float(beta)
         self.in_keys = [*student.in_keys, "is_init"]
-        self.out_keys = [*student.out_keys, Z_TEACHER, CUE, TEACHER_ACTS]
+        self.out_keys = [
+            *student.out_keys,
+            Z_TEACHER,
+            CUE,
+            TEACHER_ACTS,
+            CACHE_AVAILABLE,
+            Z_CACHED,
+        ]
         self.reseed(seed)
 
     def reseed(self, seed: int) -> None:
@@ -133,11 +150,17 @@ class DAggerPolicy(TensorDictModuleBase):
             )
             action = torch.where(acts[:, None], chunk[:, 0].clamp(-1.0, 1.0), action)
         cue = out.cue if out.cue is not None else _empty_cue(tensordict, student)
+        available = out.available
+        if available is None:
+            available = torch.zeros(n, 1, dtype=torch.bool, device=student.device)
+        cached = out.cached_z if out.cached_z is not None else torch.zeros_like(z_tea)
         for key, value in (
             ("action", action),
             (Z_TEACHER, z_tea),
             (CUE, cue),
             (TEACHER_ACTS, acts[:, None]),
+            (CACHE_AVAILABLE, available),
+            (Z_CACHED, cached.to(z_tea.dtype)),
         ):
             tensordict.set(key, value.reshape(*lead, *value.shape[1:]).to(out_device))
         return tensordict
@@ -208,7 +231,7 @@ def demo_frames(
     """Scripted-expert demo frames (``pixels``, ``proprio``, ``task_id``, ``action`` and an
     episode index, as :func:`ac2vla_rl.demos.load_demos` gives them) as distillation frames:
     ``prev_action`` and ``step_count`` from the episode's actions, ``z_tea`` from the teacher,
-    and the cue of an empty cache."""
+    and the cue of an empty cache (no reuse was possible there)."""
     from ac2vla_rl.bc import EPISODE_KEYS
 
     ep_key = next((k for k in EPISODE_KEYS if k in demos.keys(True)), None)
@@ -249,6 +272,8 @@ def demo_frames(
             Z_TEACHER: torch.cat(z),
             CUE: cache_cue(q, rc.delta_bins, None, None, None, None, None),
             TEACHER_ACTS: torch.ones(n, 1, dtype=torch.bool),
+            CACHE_AVAILABLE: torch.zeros(n, 1, dtype=torch.bool),
+            Z_CACHED: torch.zeros_like(z[0][:1]).expand(n, -1).clone(),
             "episode": episode - episode.min() + int(episode_offset),
         },
         [n],

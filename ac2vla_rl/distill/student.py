@@ -42,7 +42,7 @@ from typing import NamedTuple
 import torch
 
 from ac2vla_rl.models.backbone import Attention, Block
-from ac2vla_rl.models.compaction import topk_mask
+from ac2vla_rl.models.compaction import cell_sizes, topk_mask
 from ac2vla_rl.models.layer_skip import gated_residual
 from ac2vla_rl.models.methods import routing_bin_gate
 from ac2vla_rl.models.rope import RopeAngles, apply_rope
@@ -131,12 +131,16 @@ def relaxed_token_weights(
     scores: torch.Tensor, routing: RoutingConfig, relaxation: str
 ) -> torch.Tensor:
     """Vision-key weights ``[B, N_v]`` for ``"soft"`` (the scores) or ``"st"`` (the hard
-    ``TopKMask`` forward, the scores' gradient backward)."""
-    if relaxation == "soft":
-        return scores
-    if relaxation == "st":
-        return straight_through(topk_mask(scores.detach(), routing.keep_ratio), scores)
-    raise ValueError(f"unknown token relaxation {relaxation!r}; accepted: soft, st")
+    ``TopKMask`` forward, the scores' gradient backward). With
+    ``routing.token_weighting == "cells"`` each kept token's weight is multiplied by its cell
+    size (:func:`~ac2vla_rl.models.compaction.cell_sizes` of the top-k mask), as at inference."""
+    if relaxation not in ("soft", "st"):
+        raise ValueError(f"unknown token relaxation {relaxation!r}; accepted: soft, st")
+    hard = topk_mask(scores.detach(), routing.keep_ratio)
+    weights = scores if relaxation == "soft" else straight_through(hard, scores)
+    if routing.token_weighting == "cells":
+        weights = weights * torch.where(hard, cell_sizes(hard), torch.ones_like(scores))
+    return weights
 
 
 def relaxed_layer_alpha(

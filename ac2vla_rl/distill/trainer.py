@@ -45,7 +45,9 @@ from tensordict import TensorDict, TensorDictBase
 
 import ac2vla_rl
 from ac2vla_rl.distill.gather import (
+    CACHE_AVAILABLE,
     CUE,
+    Z_CACHED,
     Z_TEACHER,
     DAggerPolicy,
     demo_frames,
@@ -120,7 +122,8 @@ class DistillOptions:
     )
     weights: LossWeights = field(default_factory=LossWeights, metadata={"help": "loss weights"})
     routing: RoutingConfig = field(
-        default_factory=RoutingConfig, metadata={"help": "routing options of the student"}
+        default_factory=lambda: RoutingConfig(token_weighting="cells", cache_max_age=2),
+        metadata={"help": "routing options of the student"},
     )
     hidden: int = field(default=128, metadata={"help": "router hidden width"})
     position_bias: bool = field(
@@ -319,7 +322,16 @@ def train_step(
     if out.layer_probs is not None:
         terms["layers"] = layer_budget_loss(out.layer_probs, opts.layer_run_fraction)
     if out.p_cache is not None and "cache" in axes:
-        good = reuse_labels(chunks[:, 0], chunks[:, 1], opts.reuse_tolerance)
+        # frame t's reuse label: where its key was in the student's cache, the cached feature
+        # it would reuse (however old); elsewhere the previous frame's fresh feature (what a
+        # reuse written one step before would give)
+        cached_now = frames[Z_CACHED].float().reshape(p, 2, -1)[:, 1]
+        available = frames[CACHE_AVAILABLE].reshape(p, 2)[:, 1].bool()
+        reused = torch.where(available[:, None], cached_now, z_tea.reshape(p, 2, -1)[:, 0])
+        chunk_reused = _teacher_chunks(
+            teacher, reused, shared.reshape(p, 2, *shared.shape[1:])[:, 1], policy.ddim_steps
+        )
+        good = reuse_labels(chunk_reused, chunks[:, 1], opts.reuse_tolerance)
         terms["reuse"] = reuse_gate_loss(out.p_cache.reshape(p, 2, 1)[:, 1], good)
     gates = {"cache": out.p_cache, "tokens": out.token_scores, "layers": out.layer_probs}
     gates = {k: v for k, v in gates.items() if v is not None}
@@ -332,6 +344,7 @@ def train_step(
     stats["loss"] = float(loss.detach())
     if "reuse" in terms:
         stats["good_reuse"] = float(good.mean())
+        stats["available"] = float(available.float().mean())
     return loss, stats
 
 

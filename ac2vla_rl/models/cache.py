@@ -49,6 +49,7 @@ __all__ = [
     "cache_lookup",
     "cache_update",
     "delta_proxy",
+    "fresh_entries",
     "hash_projection",
     "splitmix64",
     "vision_hash",
@@ -284,6 +285,22 @@ def cache_lookup(
     return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
 
 
+def fresh_entries(valid: torch.Tensor, age: torch.Tensor, max_age: int | None) -> torch.Tensor:
+    """The entries a lookup may return: ``valid`` ``[B, K]`` whose ``z`` was computed fewer than
+    ``max_age`` steps before this one (``age < max_age``, the age counting steps since the write;
+    None: every valid entry). An expired entry is a miss, so a stale ``z`` is recomputed.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import fresh_entries
+        >>> fresh_entries(torch.tensor([[True, True, False]]), torch.tensor([[0, 2, 0]]), 2)
+        tensor([[ True, False, False]])
+    """
+    if max_age is None:
+        return valid
+    return valid & (age < int(max_age))
+
+
 def cache_update(
     z: torch.Tensor,
     key: torch.Tensor,
@@ -294,18 +311,22 @@ def cache_update(
     *,
     hit_slot: torch.Tensor,
     write: torch.Tensor,
+    refresh_hits: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the LRU cache per env, out of place.
 
-    Every valid slot ages by one; a hit slot (``hit_slot >= 0``) is refreshed to age 0;
-    where ``write`` is True, ``(query, new_z)`` go into the first free slot, else the oldest
-    (least recently used) one, at age 0.
+    Every valid slot ages by one; a hit slot (``hit_slot >= 0``) is refreshed to age 0 when
+    ``refresh_hits`` (LRU; without it an entry's age counts the steps since its ``z`` was
+    computed, see :func:`fresh_entries`); where ``write`` is True, ``(query, new_z)`` go into
+    the slot that holds the same key (an expired entry), else the first free slot, else the
+    oldest one, at age 0.
 
     Args:
         z, key, valid, age: the cache state ``[B, K, d]``, ``[B, K, 2]``, ``[B, K]``, ``[B, K]``.
         query: the step's keys ``[B, 2]``; new_z: ``[B, d]`` the features to write.
         hit_slot: int64 ``[B]`` from :func:`cache_lookup`.
         write: bool ``[B]`` (``request & ~hit`` in Algorithm 1).
+        refresh_hits: reset a hit slot's age (LRU); False with a reuse age limit.
 
     Returns:
         the new ``(z, key, valid, age)``.
@@ -313,13 +334,16 @@ def cache_update(
     b, k = valid.shape
     rows = torch.arange(b, device=valid.device)
     age = torch.where(valid, age + 1, torch.zeros_like(age))
-    refreshed = hit_slot >= 0
     age = age.clone()
-    age[rows[refreshed], hit_slot[refreshed]] = 0
-    # the slot to write: first free one, else the oldest
+    if refresh_hits:
+        refreshed = hit_slot >= 0
+        age[rows[refreshed], hit_slot[refreshed]] = 0
+    # the slot to write: the one holding the same (expired) key, else a free one, else the oldest
     free = ~valid
     oldest = torch.where(valid, age, torch.full_like(age, -1)).argmax(-1)
     target = torch.where(free.any(-1), free.to(torch.int8).argmax(-1), oldest)
+    same = valid & (key == query[:, None, :]).all(-1)
+    target = torch.where(same.any(-1), same.to(torch.int8).argmax(-1), target)
     w = write.reshape(-1)
     r, t = rows[w], target[w]
     z, key, valid = z.clone(), key.clone(), valid.clone()

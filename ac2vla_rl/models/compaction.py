@@ -12,6 +12,14 @@ The paper's token path (Sec. 3.3, Algorithm 1 lines 13-15), one function per ope
   and ``1 + N_v_orig + n`` for the text (then proprio and cognition), so a kept token sits at
   the same rotary coordinate as in the dense sequence.
 
+An addition to the paper, off unless ``RoutingConfig(token_weighting="cells")``:
+
+- :func:`cell_sizes` and :func:`cell_key_bias`: proportional attention (as in ToMe). Each kept
+  patch stands for the dropped patches nearest to it on the patch grid (its Voronoi cell), and
+  its attention key counts that many times (``+ log(cell size)`` on its attention logits), so the
+  vision tokens keep the share of attention they had in the dense sequence. The dropped
+  tokens are still not computed: the bias is one add per key.
+
 Examples:
     >>> import torch
     >>> from ac2vla_rl.models.compaction import compact, rope_align, topk_mask
@@ -35,7 +43,16 @@ import torch
 
 from ac2vla_rl.models.rope import default_positions
 
-__all__ = ["Compacted", "compact", "keep_count", "rope_align", "soft_token_scale", "topk_mask"]
+__all__ = [
+    "Compacted",
+    "cell_key_bias",
+    "cell_sizes",
+    "compact",
+    "keep_count",
+    "rope_align",
+    "soft_token_scale",
+    "topk_mask",
+]
 
 
 class Compacted(NamedTuple):
@@ -149,3 +166,52 @@ def rope_align(index: torch.Tensor, n_orig: int, n_text: int, n_extra: int = 2) 
         patch_index=index,
         device=index.device,
     )
+
+
+_GRID_DIST: dict[tuple[int, str], torch.Tensor] = {}
+
+
+def _grid_distances(grid: int, device: torch.device) -> torch.Tensor:
+    key = (grid, str(device))
+    if key not in _GRID_DIST:
+        r, c = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+        pts = torch.stack((r, c), -1).reshape(-1, 2).float()
+        # squared distance, plus a tiny index term: ties go to the lower patch index
+        d = ((pts[:, None] - pts[None]) ** 2).sum(-1) + torch.arange(grid * grid) * 1e-4
+        _GRID_DIST[key] = d.to(device)
+    return _GRID_DIST[key]
+
+
+def cell_sizes(mask: torch.Tensor) -> torch.Tensor:
+    """How many patches each kept patch stands for: ``[B, N]`` float, for a kept patch ``1 +``
+    the dropped patches nearer to it than to any other kept patch on the square patch grid
+    (ties: the lower index), 0 for a dropped patch. Each row sums to ``N``.
+
+    Args:
+        mask: bool keep mask ``[B, N]`` (:func:`topk_mask`), ``N`` a square (``grid * grid``).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.compaction import cell_sizes
+        >>> mask = torch.zeros(1, 9, dtype=torch.bool); mask[0, [0, 8]] = True  # 3 x 3, ties to 0
+        >>> cell_sizes(mask).tolist()
+        [[6.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0]]
+    """
+    b, n = mask.shape
+    grid = math.isqrt(n)
+    if grid * grid != n:
+        raise ValueError(f"cell_sizes needs a square patch grid; got {n} patches")
+    if bool((~mask.any(-1)).any()):
+        raise ValueError("every row of the keep mask must keep at least one patch")
+    d = _grid_distances(grid, mask.device)  # [N (patch), N (kept candidate)]
+    d = d[None].masked_fill(~mask[:, None, :], float("inf"))  # [B, N, N]
+    owner = d.argmin(-1)  # [B, N]: the kept patch each patch belongs to
+    sizes = torch.zeros(b, n, device=mask.device)
+    return sizes.scatter_add_(1, owner, torch.ones_like(sizes))
+
+
+def cell_key_bias(sizes: torch.Tensor) -> torch.Tensor:
+    """The additive attention-logit bias of the kept patches, ``log(cell size)`` (``[..., N']``
+    from :func:`cell_sizes` gathered at the kept indices): a key with bias ``log m`` weighs as
+    ``m`` copies of itself in the softmax."""
+    return sizes.clamp_min(1.0).log()

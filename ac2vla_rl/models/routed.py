@@ -52,11 +52,19 @@ from ac2vla_rl.models.cache import (
     cache_key,
     cache_lookup,
     cache_update,
+    fresh_entries,
     hash_projection,
     vision_pool,
     vision_pool_stats,
 )
-from ac2vla_rl.models.compaction import compact, keep_count, rope_align, soft_token_scale
+from ac2vla_rl.models.compaction import (
+    cell_key_bias,
+    cell_sizes,
+    compact,
+    keep_count,
+    rope_align,
+    soft_token_scale,
+)
 from ac2vla_rl.models.flops import (
     hash_flops,
     head_flops,
@@ -92,7 +100,10 @@ class RoutedStep(NamedTuple):
     ``token_mask`` bool ``[B, N_v]`` and ``layer_mask`` bool ``[B, L]`` (what ran: all False on a
     hit); ``flops`` ``[B, 1]`` the step's counted FLOPs; ``cache`` the new :class:`CacheState` (None
     when the cache axis is off); ``cue`` ``[B, C]`` the router's cache cue (None without a
-    router; distillation stores it as the router's input).
+    router; distillation stores it as the router's input); ``available`` bool ``[B, 1]`` (the
+    step's key was in the cache, requested or not) and ``cached_z`` ``[B, d]`` (that entry's
+    feature, zeros elsewhere), None when the cache axis is off (distillation labels reuse with
+    them).
     """
 
     chunk: torch.Tensor
@@ -107,6 +118,8 @@ class RoutedStep(NamedTuple):
     flops: torch.Tensor
     cache: CacheState | None
     cue: torch.Tensor | None = None
+    available: torch.Tensor | None = None
+    cached_z: torch.Tensor | None = None
 
     @classmethod
     def dense(
@@ -307,7 +320,8 @@ class RoutedVLA(nn.Module):
             center=self.hash_center,
             scale=self.hash_scale,
         )
-        hit, z, slot = cache_lookup(cache.z, cache.key, cache.valid, key)
+        valid = fresh_entries(cache.valid, cache.age, self.routing.cache_max_age)
+        hit, z, slot = cache_lookup(cache.z, cache.key, valid, key)
         return CacheLookup(key, hit, z, slot)
 
     def backbone_z(
@@ -333,8 +347,15 @@ class RoutedVLA(nn.Module):
                 kpm = pad if kpm is None else kpm & pad
         else:
             tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
+        attn_mask = kpm
+        if token_mask is not None and self.routing.token_weighting == "cells":
+            # proportional attention: a kept patch's key counts for its cell of dropped patches
+            bias = torch.zeros(tokens.shape[:2], device=V.device, dtype=tokens.dtype)
+            kept = cell_sizes(token_mask).gather(1, packed.index).to(bias.dtype)
+            bias[:, : kept.shape[1]] = cell_key_bias(kept)
+            attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
         angles = t.backbone.rope(positions, tokens.dtype)
-        h = run_gated_blocks(t.backbone.blocks, tokens, angles, kpm, layer_mask)
+        h = run_gated_blocks(t.backbone.blocks, tokens, angles, attn_mask, layer_mask)
         n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
         if kpm is not None:
             n_tok = kpm.sum(-1)
@@ -471,18 +492,20 @@ class RoutedVLA(nn.Module):
             flops=flops[:, None].float(),
             cache=new_cache,
             cue=None if gates is None else gates.cue,
+            available=None if look is None else look.hit[:, None],
+            cached_z=None if look is None else look.z,
         )
 
-    @staticmethod
     def write_back(
+        self,
         cache: CacheState,
         look: CacheLookup,
         z: torch.Tensor,
         request: torch.Tensor,
         hit: torch.Tensor,
     ) -> CacheState:
-        """Lines 17-18: ``C.Put(k, z)`` where requested and missed, the hit slot refreshed, and
-        the episode's hit/request counts."""
+        """Lines 17-18: ``C.Put(k, z)`` where requested and missed, the hit slot refreshed (LRU,
+        unless ``cache_max_age`` bounds reuse), and the episode's hit/request counts."""
         new_z, new_key, new_valid, new_age = cache_update(
             cache.z,
             cache.key,
@@ -492,6 +515,7 @@ class RoutedVLA(nn.Module):
             z,
             hit_slot=torch.where(hit, look.slot, torch.full_like(look.slot, -1)),
             write=request & ~hit,
+            refresh_hits=self.routing.cache_max_age is None,
         )
         return CacheState(
             new_z,

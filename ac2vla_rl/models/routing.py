@@ -43,6 +43,8 @@ METHODS: dict[str, tuple[str, ...]] = {
     "visual-similarity-cache": ("cache",),
     "static-layer-drop": ("layers",),
 }
+#: how kept vision tokens weigh in attention (RoutingConfig.token_weighting)
+TOKEN_WEIGHTINGS = ("none", "cells")
 #: the methods whose gates come from a learned router
 ROUTER_METHODS = ("ac2", "visual-only")
 
@@ -95,6 +97,16 @@ class RoutingConfig:
     tau_cache: float = field(
         default=0.2, metadata={"help": "cache reuse request threshold (1.0 disables reuse)"}
     )
+    #: how kept vision tokens weigh in attention: "none" (as in the dense sequence) or "cells"
+    #: (each kept token counts for the dropped patches nearest to it: proportional attention,
+    #: :func:`~ac2vla_rl.models.compaction.cell_sizes`)
+    token_weighting: str = field(
+        default="none",
+        metadata={
+            "help": "kept tokens' attention weight: none, or cells (each counts for the dropped "
+            "patches nearest to it)"
+        },
+    )
     #: BinGate threshold on the layer execution probabilities
     layer_threshold: float = field(default=0.5, metadata={"help": "BinGate layer threshold"})
     #: cap on layers skipped per step (None: no cap)
@@ -106,6 +118,17 @@ class RoutingConfig:
     num_layers_skipped: int | None = field(
         default=None,
         metadata={"help": "force this many layers skipped per step (none: the gates decide)"},
+    )
+    #: a cached feature serves lookups for at most this many steps after it was computed (None:
+    #: no limit, and a hit refreshes its entry's LRU age). With a limit, an entry's age counts
+    #: the steps since its z was computed, hits do not refresh it, and the oldest entry is
+    #: replaced first: a stale z is never reused past the limit
+    cache_max_age: int | None = field(
+        default=None,
+        metadata={
+            "help": "reuse a cached feature for at most this many steps after it was computed "
+            "(none: no limit)"
+        },
     )
     #: cache slots K per env (the env's CognitionCacheTransform(slots=K))
     cache_slots: int = field(default=4, metadata={"help": "cognition-cache slots per env"})
@@ -132,6 +155,11 @@ class RoutingConfig:
             raise ValueError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k}")
         if isinstance(k, int) and k < 1:
             raise ValueError(f"keep_ratio as a token count must be >= 1, got {k}")
+        if self.token_weighting not in TOKEN_WEIGHTINGS:
+            raise ValueError(
+                f"unknown token_weighting {self.token_weighting!r}; accepted: "
+                f"{', '.join(TOKEN_WEIGHTINGS)}"
+            )
         if not 0.0 <= self.tau_cache <= 1.0:
             raise ValueError(f"tau_cache must be in [0, 1], got {self.tau_cache}")
         if not 0.0 <= self.layer_threshold <= 1.0:
@@ -140,6 +168,8 @@ class RoutingConfig:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"{name} must be >= 0 or None, got {value}")
+        if self.cache_max_age is not None and self.cache_max_age < 1:
+            raise ValueError(f"cache_max_age must be >= 1 or None, got {self.cache_max_age}")
         if self.cache_slots < 1:
             raise ValueError(f"cache_slots must be >= 1, got {self.cache_slots}")
         if self.fastv_layer < 0:
