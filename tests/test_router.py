@@ -716,3 +716,21 @@ def test_evaluate_flags_override_a_router_checkpoints_routing_options(tmp_path, 
     assert built["routing"].mode == "routed"  # the saved mode, not the script's dense default
     script.main([*argv, "--out-dir", str(tmp_path), "--keep-ratio", "0.6"])
     assert (built["routing"].keep_ratio, built["routing"].tau_cache) == (0.6, 0.5)
+
+
+def test_rekey_coarsens_the_cache_key_and_travels_with_the_router(tmp_path):
+    from ac2vla_rl.policy.routed import load_router
+
+    pol = RoutedVLAPolicy(tiny_teacher(), seed=0)
+    V = torch.randn(2, 100, 32)
+    cache = CacheState.empty(2, 4, 32)
+    norm = torch.tensor([[0.3], [0.3]])
+    assert pol.model.lookup(V, norm, cache).key[:, 0].tolist() == [2, 2]
+    pol.model.rekey(hash_bits=4, delta_max_norm=2.0)
+    assert pol.model.hash_proj.shape == (32, 4)
+    assert pol.model.lookup(V, norm, cache).key[:, 0].tolist() == [1, 1]
+    pol.save_router(tmp_path / "r.pt")
+    router, _ = load_router(tmp_path / "r.pt", pol.config)
+    assert router.config.hash_bits == 4 and router.config.delta_max_norm == 2.0
+    with pytest.raises(ValueError, match="delta_max_norm"):
+        pol.model.rekey(delta_max_norm=0.0)

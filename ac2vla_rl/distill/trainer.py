@@ -136,6 +136,20 @@ class DistillOptions:
     init_router: str | None = field(
         default=None, metadata={"help": "start from this router checkpoint (none: a new one)"}
     )
+    hash_bits: int | None = field(
+        default=None,
+        metadata={
+            "help": "cache key: sign bits of the vision hash (none: the router's own; 16 for "
+            "a new router)"
+        },
+    )
+    delta_max_norm: float | None = field(
+        default=None,
+        metadata={
+            "help": "cache key: top of the Quant(||Delta a||) bins (none: the router's own; "
+            "1.0 for a new router)"
+        },
+    )
     demos: str | None = field(
         default=None, metadata={"help": "also train on these scripted-expert demos"}
     )
@@ -233,7 +247,8 @@ def _barrier(world: int) -> None:
 
 
 def make_student(opts: DistillOptions) -> RoutedVLAPolicy:
-    """The routed student over the frozen teacher, with a new router (or ``init_router``)."""
+    """The routed student over the frozen teacher, with a new router (or ``init_router``), its
+    cache key rekeyed to ``hash_bits`` / ``delta_max_norm`` when given."""
     overrides = opts.routing.to_dict()
     if opts.init_router is not None:
         policy = RoutedVLAPolicy.from_checkpoint(
@@ -245,6 +260,7 @@ def make_student(opts: DistillOptions) -> RoutedVLAPolicy:
         policy = RoutedVLAPolicy.from_checkpoint(
             opts.teacher, None, device=opts.device, seed=opts.seed, router_config=rc, **overrides
         )
+    policy.model.rekey(hash_bits=opts.hash_bits, delta_max_norm=opts.delta_max_norm)
     return policy
 
 

@@ -245,6 +245,29 @@ class RoutedVLA(nn.Module):
         return self.routing.cache_slots
 
     @torch.no_grad()
+    def rekey(self, *, hash_bits: int | None = None, delta_max_norm: float | None = None) -> None:
+        """Change the cache key's resolution: the vision hash's sign bits and the top of the
+        ``Quant(||Delta a||)`` bins (the router's config is updated, so a saved router keeps
+        the new key; the router's weights do not depend on either). Coarser keys hit more
+        often; ``cache_max_age`` and the reuse gate bound what a coarse key reuses."""
+        if self.router is None:
+            raise ValueError(f"method {self.method!r} has no router whose key could change")
+        changes: dict[str, Any] = {}
+        if hash_bits is not None:
+            changes["hash_bits"] = int(hash_bits)
+        if delta_max_norm is not None:
+            if not delta_max_norm > 0:
+                raise ValueError(f"delta_max_norm must be > 0, got {delta_max_norm}")
+            changes["delta_max_norm"] = float(delta_max_norm)
+        if not changes:
+            return
+        rc = RouterConfig.from_dict({**self.router.config.to_dict(), **changes})
+        self.router.config = rc
+        self.router_config = rc
+        if self.routing.method != "visual-similarity-cache":
+            proj = hash_projection(self.teacher.config.d_model, rc.hash_bits, rc.hash_seed)
+            self.hash_proj = proj.to(self.hash_proj.device)
+
     def calibrate_hash(
         self,
         pixels: torch.Tensor | None = None,
