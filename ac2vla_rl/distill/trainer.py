@@ -122,7 +122,7 @@ class DistillOptions:
     )
     weights: LossWeights = field(default_factory=LossWeights, metadata={"help": "loss weights"})
     routing: RoutingConfig = field(
-        default_factory=lambda: RoutingConfig(token_weighting="cells", cache_max_age=2),
+        default_factory=lambda: RoutingConfig(token_weighting="cells", cache_max_age=3),
         metadata={"help": "routing options of the student"},
     )
     hidden: int = field(default=128, metadata={"help": "router hidden width"})
@@ -137,17 +137,17 @@ class DistillOptions:
         default=None, metadata={"help": "start from this router checkpoint (none: a new one)"}
     )
     hash_bits: int | None = field(
-        default=None,
+        default=8,
         metadata={
-            "help": "cache key: sign bits of the vision hash (none: the router's own; 16 for "
-            "a new router)"
+            "help": "cache key: sign bits of the vision hash, set on the new or initial router "
+            "(none: the router's own)"
         },
     )
     delta_max_norm: float | None = field(
-        default=None,
+        default=2.0,
         metadata={
-            "help": "cache key: top of the Quant(||Delta a||) bins (none: the router's own; "
-            "1.0 for a new router)"
+            "help": "cache key: top of the Quant(||Delta a||) bins, set on the new or initial "
+            "router (none: the router's own)"
         },
     )
     demos: str | None = field(
