@@ -30,7 +30,7 @@ def pool(runs):
         "ci95": list(wilson_interval(k, n)),
     }
     for s in STATS:
-        out[s] = sum(r.get(s, 0.0) * w for r, w in zip(runs, steps)) / sum(steps)
+        out[s] = sum(r.get(s, 0.0) * w for r, w in zip(runs, steps, strict=True)) / sum(steps)
     out["mean_length"] = sum(steps) / n
     out["episode_success"] = [e for r in runs for e in r["episode_success"]]
     return out
