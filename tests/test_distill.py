@@ -422,3 +422,18 @@ def test_two_gathering_workers_use_torchrls_multiprocess_collector(tmp_path):
     new = torch.cat((torch.tensor([True]), ep[1:] != ep[:-1]))
     assert (step[~new] == step[torch.nonzero(~new).reshape(-1) - 1] + 1).all()  # contiguous
     assert len(set(ep.tolist())) == int(new.sum())  # one block per episode
+
+
+@pytest.mark.slow
+def test_distill_with_gathering_workers_exits_when_done(tmp_path):
+    # TorchRL's shared-memory weight-sync scheme, left to its __del__ at interpreter exit,
+    # deadlocked the process after a run with --workers 2 (gather_round now shuts it down)
+    opts = _tiny_run_options(tmp_path, "exit", workers=2, rounds=1, frames_per_round=24)
+    script = Path(__file__).resolve().parents[1] / "train" / "distill.py"
+    cmd = [sys.executable, str(script), "--teacher", opts.teacher, "--out", opts.out]
+    cmd += ["--rounds", "1", "--frames-per-round", "24", "--steps-per-round", "2"]
+    cmd += ["--batch-pairs", "4", "--hidden", "16", "--max-steps", "12", "--workers", "2"]
+    cmd += ["--eval-episodes", "0", "--no-record", "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (Path(opts.out) / "router.pt").exists()

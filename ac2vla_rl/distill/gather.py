@@ -219,10 +219,23 @@ def gather_round(
         batch = next(iter(collector))
     finally:
         collector.shutdown()
+        _shutdown_weight_sync(collector)
     batch = batch.reshape(-1)[:frames] if workers > 1 else batch
     out = batch.select(*FRAME_KEYS).clone().cpu()
     out["episode"] = batch["collector", "traj_ids"].reshape(-1).cpu() + int(episode_offset)
     return out
+
+
+def _shutdown_weight_sync(collector: Any) -> None:
+    """Shut the collector's weight-sync schemes down now. Left to their ``__del__`` at
+    interpreter exit, TorchRL 0.15's shared-memory scheme puts "stop" on a multiprocessing queue,
+    whose feeder thread cannot start during finalisation, and the process never exits."""
+    schemes = getattr(collector, "_weight_sync_schemes", None) or {}
+    for scheme in list(schemes.values()):
+        try:
+            scheme.shutdown()
+        except Exception:  # noqa: BLE001 (best effort: the collector is already shut down)
+            pass
 
 
 def demo_frames(
