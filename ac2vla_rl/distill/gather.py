@@ -286,7 +286,7 @@ def demo_frames(
             CUE: cache_cue(q, rc.delta_bins, None, None, None, None, None),
             TEACHER_ACTS: torch.ones(n, 1, dtype=torch.bool),
             CACHE_AVAILABLE: torch.zeros(n, 1, dtype=torch.bool),
-            Z_CACHED: torch.zeros_like(z[0][:1]).expand(n, -1).clone(),
+            Z_CACHED: torch.zeros(n, teacher.config.d_model),
             "episode": episode - episode.min() + int(episode_offset),
         },
         [n],

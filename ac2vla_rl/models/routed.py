@@ -244,7 +244,6 @@ class RoutedVLA(nn.Module):
         """Cache slots ``K`` per env."""
         return self.routing.cache_slots
 
-    @torch.no_grad()
     def rekey(self, *, hash_bits: int | None = None, delta_max_norm: float | None = None) -> None:
         """Change the cache key's resolution: the vision hash's sign bits and the top of the
         ``Quant(||Delta a||)`` bins (the router's config is updated, so a saved router keeps
@@ -268,6 +267,7 @@ class RoutedVLA(nn.Module):
             proj = hash_projection(self.teacher.config.d_model, rc.hash_bits, rc.hash_seed)
             self.hash_proj = proj.to(self.hash_proj.device)
 
+    @torch.no_grad()
     def calibrate_hash(
         self,
         pixels: torch.Tensor | None = None,
