@@ -62,8 +62,18 @@ def episode_firsts(task: str, seeds: list[int]) -> torch.Tensor:
     return torch.stack(frames)
 
 
-def methods(teacher: str, skip: int) -> dict[str, RoutedVLAPolicy | DenseVLAPolicy]:
-    r = RoutedVLAPolicy.from_checkpoint
+def methods(
+    teacher: str, skip: int, router: str = "none"
+) -> dict[str, RoutedVLAPolicy | DenseVLAPolicy]:
+    """The policies timed: the dense teacher and each routed mode and baseline at fixed budgets
+    (``router``: "none", an untrained router, as the module docstring says; or a router file,
+    whose saved routing options then apply except for the budgets set here)."""
+
+    def r(teacher_path, **kwargs):
+        if "method" in kwargs and kwargs["method"] != "ac2":
+            return RoutedVLAPolicy.from_checkpoint(teacher_path, "none", **kwargs)
+        return RoutedVLAPolicy.from_checkpoint(teacher_path, router, **kwargs)
+
     return {
         "dense teacher": DenseVLAPolicy.from_checkpoint(teacher, seed=0),
         "ac2 dense mode": r(teacher, mode="dense", seed=0),
@@ -141,12 +151,17 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--layers-skipped", type=int, default=2)
     parser.add_argument("--seed", type=int, default=10_000)
+    parser.add_argument(
+        "--router",
+        default="none",
+        help='"none" (an untrained router at the fixed budgets), "default" or a router file',
+    )
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     frames = record(args.teacher, args.task, args.steps, args.seed)
-    pols = methods(args.teacher, args.layers_skipped)
+    pols = methods(args.teacher, args.layers_skipped, args.router)
     for pol in pols.values():  # warm-up
         run_sequence(pol, frames[:5])
     times: dict[str, list[float]] = {name: [] for name in pols}

@@ -219,11 +219,19 @@ class DiffusionActionHead(nn.Module):
             noise: the initial noise itself ``[B, H+1, A]`` (overrides ``generator``).
         """
         cfg = self.config
-        ts = ddim_timesteps(cfg.diffusion_steps, steps or cfg.ddim_steps)
-        shape = (z.shape[0], cfg.chunk_len, cfg.action_dim)
+        steps = steps or cfg.ddim_steps
         if noise is None:
+            shape = (z.shape[0], cfg.chunk_len, cfg.action_dim)
             gen_device = generator.device if generator is not None else z.device
             noise = torch.randn(shape, generator=generator, device=gen_device)
+        return self.ddim(z, noise, steps)
+
+    def ddim(self, z: torch.Tensor, noise: torch.Tensor, steps: int) -> torch.Tensor:
+        """The deterministic DDIM loop from the initial ``noise`` ``[B, H+1, A]`` in ``steps``
+        steps (pure: what :class:`~ac2vla_rl.models.compiled.CompiledVLA` compiles as one
+        graph)."""
+        cfg = self.config
+        ts = ddim_timesteps(cfg.diffusion_steps, steps)
         x = noise.to(device=z.device, dtype=z.dtype)
         net = self.net
         t_emb = net.t_mlp(timestep_embedding(torch.tensor(ts, device=z.device), net.width))

@@ -73,9 +73,10 @@ from ac2vla_rl.models.flops import (
     vision_flops,
 )
 from ac2vla_rl.models.layer_skip import run_gated_blocks
-from ac2vla_rl.models.methods import gate_source
+from ac2vla_rl.models.methods import Gates, gate_source
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, RouterOutput
 from ac2vla_rl.models.routing import RoutingConfig
+from ac2vla_rl.models.stage_timer import StageTimer
 from ac2vla_rl.models.vla import DenseVLA
 
 __all__ = ["CacheLookup", "RoutedStep", "RoutedVLA"]
@@ -214,6 +215,9 @@ class RoutedVLA(nn.Module):
         mask[static_drop] = False
         self.register_buffer("static_layer_mask", mask, persistent=False)
         self._fixed_flops_cache: dict[int | None, float] = {}
+        #: a :class:`~ac2vla_rl.models.stage_timer.StageTimer` to time the stages of
+        #: :meth:`step` (None: not timed)
+        self.timer: StageTimer | None = None
 
     @staticmethod
     def _check(routing: RoutingConfig, cfg) -> None:
@@ -371,6 +375,7 @@ class RoutedVLA(nn.Module):
         else:
             tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
         attn_mask = kpm
+        timer = self.timer
         if token_mask is not None and self.routing.token_weighting == "cells":
             # proportional attention: a kept patch's key counts for its cell of dropped patches
             bias = torch.zeros(tokens.shape[:2], device=V.device, dtype=tokens.dtype)
@@ -378,11 +383,16 @@ class RoutedVLA(nn.Module):
             bias[:, : kept.shape[1]] = cell_key_bias(kept)
             attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
         angles = t.backbone.rope(positions, tokens.dtype)
-        h = run_gated_blocks(t.backbone.blocks, tokens, angles, attn_mask, layer_mask)
+        if timer is not None:
+            timer.lap("compaction")
+        h = run_gated_blocks(t.inference_blocks(), tokens, angles, attn_mask, layer_mask)
         n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
         if kpm is not None:
             n_tok = kpm.sum(-1)
-        return t.backbone.ln_f(h[:, -1]), n_tok
+        z = t.backbone.ln_f(h[:, -1])
+        if timer is not None:
+            timer.lap("gated blocks")
+        return z, n_tok
 
     def soft_z(
         self,
@@ -425,32 +435,47 @@ class RoutedVLA(nn.Module):
         on."""
         t, cfg, source, axes = self.teacher, self.config, self.source, self.axes
         b, n_v, L, dev = pixels.shape[0], cfg.n_vision, cfg.n_layers, pixels.device
+        timer = self.timer
+        if timer is not None:
+            timer.start()
         if "cache" in axes and cache is None:
             raise ValueError(
                 "the cache axis is on but no cache state was given: add "
                 "CognitionCacheTransform(slots, feature_dim) to the env"
             )
-        # lines 1-3: vision tokens, instruction tokens
-        V = t.encode_vision(pixels)
-        E, text_mask = t.embed_text(task_id)
         flops = torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64)
-        # lines 4-9: the cache key and lookup, then the gates (the probe is in the router's cue)
-        look = self.lookup(V, source.key_norm(delta_norm), cache) if "cache" in axes else None
-        gates = (
-            source.gates(
+        fast = t._fast()
+        if fast is None:
+            # lines 1-3: vision tokens, instruction tokens
+            V = t.encode_vision(pixels)
+            E, text_mask = t.embed_text(task_id)
+            if timer is not None:
+                timer.lap("vision")
+            # lines 4-9: the cache key and lookup, then the gates (the probe is in the cue)
+            look = self.lookup(V, source.key_norm(delta_norm), cache) if "cache" in axes else None
+            if timer is not None:
+                timer.lap("hash+lookup")
+            gates = self.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
+            if timer is not None:
+                timer.lap("router")
+        else:  # the same, as one compiled graph
+            t.text.check_ids(task_id)
+            V, E, text_mask, look, gates = fast.call(
+                "front",
+                _front,
+                b,
                 self,
-                V,
-                E,
-                text_mask,
-                prev_action=prev_action,
-                step_count=step_count,
-                delta_norm=delta_norm,
-                lookup=look,
-                cache=cache,
+                pixels,
+                task_id,
+                prev_action,
+                step_count,
+                delta_norm,
+                cache,
             )
-            if axes
-            else None
-        )
+            if timer is not None:
+                timer.lap("vision")
+                timer.lap("hash+lookup")
+                timer.lap("router")
         # lines 6-11: request when p_cache >= tau_cache (tau_cache = 1.0 disables reuse); a hit
         # reuses the cached z
         request = torch.zeros(b, dtype=torch.bool, device=dev)
@@ -477,6 +502,8 @@ class RoutedVLA(nn.Module):
                     self, None if probs is None else probs[miss], miss.numel()
                 )
             mm = None if text_mask is None else text_mask[miss]
+            if timer is not None:
+                timer.lap("masks")
             out = source.backbone(self, V[miss], E[miss], mm, proprio[miss], tmask, lmask)
             if out.token_mask is not None:
                 tmask = out.token_mask
@@ -497,12 +524,16 @@ class RoutedVLA(nn.Module):
         new_cache = None
         if look is not None:
             new_cache = self.write_back(cache, look, z, request, hit)
+        if timer is not None:
+            timer.lap("scatter")
         # line 21: the DiT head on every sample's z
         chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
+        if timer is not None:
+            timer.lap("head")
         p_cache = None if gates is None else gates.p_cache
         layer_probs = None if gates is None else gates.layer_probs
         ones = torch.ones
-        return RoutedStep(
+        out = RoutedStep(
             chunk=chunk,
             z=z,
             p_cache=p_cache if p_cache is not None else torch.zeros(b, 1, device=dev),
@@ -517,6 +548,35 @@ class RoutedVLA(nn.Module):
             cue=None if gates is None else gates.cue,
             available=None if look is None else look.hit[:, None],
             cached_z=None if look is None else look.z,
+        )
+        if timer is not None:
+            timer.lap("output")
+        return out
+
+    def gates(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        prev_action: torch.Tensor,
+        step_count: torch.Tensor,
+        delta_norm: torch.Tensor,
+        look: CacheLookup | None,
+        cache: CacheState | None,
+    ) -> Gates | None:
+        """Lines 4-5: the method's gates (None when no axis is on)."""
+        if not self.axes:
+            return None
+        return self.source.gates(
+            self,
+            V,
+            E,
+            text_mask,
+            prev_action=prev_action,
+            step_count=step_count,
+            delta_norm=delta_norm,
+            lookup=look,
+            cache=cache,
         )
 
     def write_back(
@@ -548,3 +608,24 @@ class RoutedVLA(nn.Module):
             cache.hits + hit[:, None].long(),
             cache.requests + request[:, None].long(),
         )
+
+
+def _front(
+    routed: RoutedVLA,
+    pixels: torch.Tensor,
+    task_id: torch.Tensor,
+    prev_action: torch.Tensor,
+    step_count: torch.Tensor,
+    delta_norm: torch.Tensor,
+    cache: CacheState | None,
+):
+    """Lines 1-9 of a step as one function (what the compiled path runs as one graph): vision
+    and instruction tokens, the cache key and lookup, the gates."""
+    t = routed.teacher
+    V = t.vision(pixels)
+    E, text_mask = t.text.lookup(task_id)
+    look = None
+    if "cache" in routed.axes:
+        look = routed.lookup(V, routed.source.key_norm(delta_norm), cache)
+    gates = routed.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
+    return V, E, text_mask, look, gates

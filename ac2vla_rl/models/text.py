@@ -164,9 +164,18 @@ class TextEmbedder(nn.Module):
         self.type_embedding = nn.Parameter(torch.zeros(config.d_model))
 
     def forward(self, task_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        idx = task_id.reshape(-1).long()
+        self.check_ids(task_id)
+        return self.lookup(task_id)
+
+    def check_ids(self, task_id: torch.Tensor) -> None:
+        """Raise ``ValueError`` for task ids outside ``[0, num_tasks)``."""
+        idx = task_id.reshape(-1)
         if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= self.config.num_tasks):
             raise ValueError(
                 f"task_id out of range [0, {self.config.num_tasks}): {idx.unique().tolist()}"
             )
+
+    def lookup(self, task_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` without the range check (ids already checked)."""
+        idx = task_id.reshape(-1).long()
         return self.proj(self.tokens[idx]) + self.type_embedding, self.mask[idx]

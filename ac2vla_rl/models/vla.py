@@ -17,7 +17,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -25,6 +25,7 @@ from torch import nn
 
 from ac2vla_rl.models.action_head import DiffusionActionHead
 from ac2vla_rl.models.backbone import Backbone
+from ac2vla_rl.models.compiled import CompiledVLA
 from ac2vla_rl.models.config import VLAConfig
 from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.text import TextEmbedder
@@ -91,6 +92,36 @@ class DenseVLA(nn.Module):
         self.head = DiffusionActionHead(config)
         self.register_buffer("proprio_mean", torch.zeros(config.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(config.proprio_dim))
+        self._compiled: CompiledVLA | None = None
+
+    # -- compiled inference -------------------------------------------------------------
+    def compile_inference(
+        self, mode: str | None = None, buckets: Sequence[int] | None = None
+    ) -> CompiledVLA:
+        """Run inference (gradients off) through compiled graphs from now on: the vision
+        encoder, the backbone blocks (one shared graph) and the DDIM loop
+        (:class:`~ac2vla_rl.models.compiled.CompiledVLA`; ``mode`` and ``buckets`` go to
+        it). Returns it; calling again replaces it. Training (gradients on) stays eager."""
+        kwargs = {} if buckets is None else {"buckets": buckets}
+        self._compiled = CompiledVLA(self, mode=mode, **kwargs)
+        return self._compiled
+
+    @property
+    def compiled(self) -> CompiledVLA | None:
+        """The compiled stages (:meth:`compile_inference`), None when eager."""
+        return self._compiled
+
+    def _fast(self) -> CompiledVLA | None:
+        """The compiled stages when they apply to this call (compiled, gradients off)."""
+        if self._compiled is None or torch.is_grad_enabled():
+            return None
+        return self._compiled
+
+    def inference_blocks(self) -> Sequence[Callable[..., torch.Tensor]]:
+        """The backbone's blocks as callables ``block(h, angles, mask)``: the compiled ones
+        when :meth:`compile_inference` applies to this call, the modules otherwise."""
+        fast = self._fast()
+        return self.backbone.blocks if fast is None else fast.blocks
 
     # -- stages -------------------------------------------------------------------------
     @torch.no_grad()
@@ -101,7 +132,8 @@ class DenseVLA(nn.Module):
 
     def encode_vision(self, pixels: torch.Tensor) -> torch.Tensor:
         """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``V`` ``[B, N_v, d]``."""
-        return self.vision(pixels)
+        fast = self._fast()
+        return self.vision(pixels) if fast is None else fast.vision(pixels)
 
     def embed_text(self, task_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``task_id`` ``[B, 1]`` (or ``[B]``) -> ``(E [B, T_max, d], mask [B, T_max] bool)``."""
@@ -163,7 +195,13 @@ class DenseVLA(nn.Module):
     ) -> torch.Tensor:
         """Run the backbone on ``[V, E, proprio, cognition]``; returns ``z_t`` ``[B, d]``."""
         tokens, positions, kpm = self.assemble(V, E, mask, proprio, positions)
-        return self.backbone(tokens, positions, kpm)[:, -1]
+        if self._fast() is None:
+            return self.backbone(tokens, positions, kpm)[:, -1]
+        angles = self.backbone.rope(positions, tokens.dtype)
+        h = tokens
+        for block in self.inference_blocks():
+            h = block(h, angles, kpm)
+        return self.backbone.ln_f(h[:, -1])
 
     def forward_z(
         self, pixels: torch.Tensor, proprio: torch.Tensor, task_id: torch.Tensor
@@ -179,7 +217,14 @@ class DenseVLA(nn.Module):
         steps: int | None = None,
     ) -> torch.Tensor:
         """DDIM-sample action chunks ``[B, H+1, A]`` from ``z`` (``steps`` default 8)."""
-        return self.head.sample(z, generator=generator, steps=steps)
+        fast = self._fast()
+        if fast is None:
+            return self.head.sample(z, generator=generator, steps=steps)
+        cfg = self.config
+        gen_device = generator.device if generator is not None else z.device
+        shape = (z.shape[0], cfg.chunk_len, cfg.action_dim)
+        noise = torch.randn(shape, generator=generator, device=gen_device).to(z)
+        return fast.ddim(z, noise, steps or cfg.ddim_steps)
 
     def forward(
         self,

@@ -82,6 +82,12 @@ class VLAPolicyBase(TensorDictModuleBase):
         ensemble: CogACT adaptive ensembling of overlapping chunks per env (an env's history is
             reset where ``step_count`` is 0 or ``is_init`` is True).
         ensemble_alpha: the ensembling temperature.
+        compile: run inference through compiled graphs
+            (:meth:`DenseVLA.compile_inference <ac2vla_rl.models.DenseVLA.compile_inference>`:
+            the vision encoder, the backbone blocks, the DDIM loop); the first steps of each
+            new shape build the graphs (warm-up).
+        compile_mode: the ``torch.compile`` mode (None: CUDA graphs on CUDA, the default
+            elsewhere).
 
     A subclass sets ``self.model`` before calling :meth:`setup`.
     """
@@ -96,10 +102,15 @@ class VLAPolicyBase(TensorDictModuleBase):
         ensemble: bool,
         ensemble_alpha: float,
         device: torch.device | str | None,
+        compile: bool = False,
+        compile_mode: str | None = None,
     ) -> None:
-        """Move the model to ``device`` and set up noise and ensembling."""
+        """Move the model to ``device``, set up noise and ensembling, and compile it when
+        asked."""
         if device is not None:
             self.model.to(device)
+        if compile:
+            self.vla.compile_inference(mode=compile_mode)
         self.ddim_steps = ddim_steps
         self.ensembler = (
             AdaptiveEnsembler(self.config.chunk_len, ensemble_alpha) if ensemble else None
@@ -111,6 +122,11 @@ class VLAPolicyBase(TensorDictModuleBase):
     def vla(self) -> DenseVLA:
         """The dense network (the teacher, for a routed policy)."""
         raise NotImplementedError
+
+    @property
+    def compiled(self) -> bool:
+        """True when inference runs through compiled graphs (``compile=True``)."""
+        return self.vla.compiled is not None
 
     @property
     def config(self) -> VLAConfig:

@@ -88,6 +88,10 @@ class DenseVLAPolicy(VLAPolicyBase):
             in the input: wrap the env with ``StepCounter`` or ``InitTracker``).
         ensemble_alpha: the ensembling temperature.
         ddim_steps: DDIM steps (``config.ddim_steps`` when None).
+        compile: run through compiled graphs (vision, backbone blocks, the DDIM loop; see
+            :class:`~ac2vla_rl.models.compiled.CompiledVLA`); actions equal the eager ones to
+            float tolerance.
+        compile_mode: the ``torch.compile`` mode (None: CUDA graphs on CUDA).
 
     Keys: in ``pixels`` uint8 ``[*B, 3, H, W]``, ``proprio`` ``[*B, P]``, ``task_id``
     ``[*B, 1]``; out ``action`` ``[*B, A]`` (first action of the chunk, clipped to ``[-1, 1]``),
@@ -128,6 +132,8 @@ class DenseVLAPolicy(VLAPolicyBase):
         ensemble: bool = False,
         ensemble_alpha: float = 0.1,
         ddim_steps: int | None = None,
+        compile: bool = False,
+        compile_mode: str | None = None,
     ):
         super().__init__()
         self.model = model if model is not None else DenseVLA(config)
@@ -137,6 +143,8 @@ class DenseVLAPolicy(VLAPolicyBase):
             ensemble=ensemble,
             ensemble_alpha=ensemble_alpha,
             device=device,
+            compile=compile,
+            compile_mode=compile_mode,
         )
         self._flops_cache: dict[int, float] = {}
         # this step's analytic FLOPs for each task_id, built once: the per-step path only indexes

@@ -157,6 +157,9 @@ class RoutedVLAPolicy(VLAPolicyBase):
             :class:`~ac2vla_rl.policy.DenseVLAPolicy` (``action`` is then the ensembled one;
             ``action_chunk`` stays this step's chunk).
         ensemble_alpha: the ensembling temperature.
+        compile: run through compiled graphs, as :class:`~ac2vla_rl.policy.DenseVLAPolicy`
+            (the teacher's stages; the routed step's orchestration stays eager).
+        compile_mode: the ``torch.compile`` mode (None: CUDA graphs on CUDA).
         router_config: the :class:`~ac2vla_rl.models.router.RouterConfig` of a new router.
         **overrides: :class:`~ac2vla_rl.models.routing.RoutingConfig` fields replacing
             ``routing``'s: ``mode`` (``"dense"``, ``"routed"``, ``"cache"``, ``"tokens"``,
@@ -199,6 +202,8 @@ class RoutedVLAPolicy(VLAPolicyBase):
         ddim_steps: int | None = None,
         ensemble: bool = False,
         ensemble_alpha: float = 0.1,
+        compile: bool = False,
+        compile_mode: str | None = None,
         router_config: RouterConfig | None = None,
         **overrides: Any,
     ):
@@ -210,6 +215,8 @@ class RoutedVLAPolicy(VLAPolicyBase):
             ensemble=ensemble,
             ensemble_alpha=ensemble_alpha,
             device=device,
+            compile=compile,
+            compile_mode=compile_mode,
         )
         self.in_keys = ["pixels", "proprio", "task_id"]
         if self.model.axes:

@@ -1,0 +1,229 @@
+"""Compiled inference: the dense VLA's stages as ``torch.compile`` graphs with bucketed static shapes.
+
+On a CPU at batch 1 an eager step is bound by per-operator overhead (``DESIGN.md``, "Speed on a
+CPU at batch 1"). :class:`CompiledVLA` compiles the three stages every step pays for, each as
+one graph per input signature (``dynamic=False``):
+
+- the vision encoder (patch embedding and position embeddings);
+- one backbone block. The six blocks share one graph per shape: the compiled function takes the
+  block as an argument and its weights are graph inputs, so a layer-gated backbone calls the
+  same graph for whichever layers run, and a skipped layer is still not computed;
+- the whole DDIM loop of the action head (its 8 denoising passes and updates) as one graph.
+
+Shapes are kept static per bucket so that recompiles stay bounded: the batch (or the sub-batch
+of the samples that run a block) is padded up to the next size in ``buckets`` (1, 2, 4, 8, ...)
+by repeating its first row, and the result is cut back. Every stage is batch-independent
+(sample ``b``'s result depends on row ``b`` only), so padding changes nothing. The sequence
+length is static per kept-token count and instruction length, so a closed-loop run of one task
+builds one graph per stage and signature; :attr:`CompiledVLA.graphs` lists them.
+
+Gradients never flow through the compiled stages: :class:`~ac2vla_rl.models.DenseVLA` uses them
+only with gradients off (policies act under ``torch.no_grad``), and training runs the eager
+modules. On CUDA the default mode is ``"reduce-overhead"`` (CUDA graphs); outputs are cloned
+out of the graphs' static buffers.
+
+Examples:
+    >>> import torch
+    >>> from ac2vla_rl.models.compiled import batch_bucket, pad_batch
+    >>> batch_bucket(3), batch_bucket(1), batch_bucket(130)
+    (4, 1, 256)
+    >>> pad_batch(torch.tensor([[1.0], [2.0], [3.0]]), 4)[:, 0].tolist()
+    [1.0, 2.0, 3.0, 1.0]
+
+    Compiling a policy (the first calls build the graphs; later ones reuse them):
+
+    >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+    >>> vla = DenseVLA(VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2))
+    >>> compiled = vla.compile_inference()  # what DenseVLAPolicy(..., compile=True) does
+    >>> compiled.num_graphs  # nothing is built before the first call
+    0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
+
+import torch
+from torch import nn
+from torch.utils import _pytree as pytree
+
+from ac2vla_rl.models.rope import RopeAngles
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ac2vla_rl.models.vla import DenseVLA
+
+__all__ = ["BATCH_BUCKETS", "COMPILE_MODES", "CompiledVLA", "batch_bucket", "pad_batch"]
+
+#: the batch sizes a compiled stage is built for (a larger batch rounds up to a multiple of 128)
+BATCH_BUCKETS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128)
+#: ``torch.compile`` modes accepted (None: the device's default)
+COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+#: compiled graphs allowed per stage function before dynamo falls back to eager (the default of
+#: 8 is too few for several tasks' instruction lengths times sub-batch buckets)
+RECOMPILE_LIMIT = 64
+
+
+def batch_bucket(n: int, buckets: Sequence[int] = BATCH_BUCKETS) -> int:
+    """The smallest bucket ``>= n`` (beyond the largest: ``n`` rounded up to its multiple)."""
+    if n < 1:
+        raise ValueError(f"batch size must be >= 1, got {n}")
+    for size in buckets:
+        if size >= n:
+            return size
+    top = buckets[-1]
+    return -(-n // top) * top
+
+
+def pad_batch(x: torch.Tensor | None, size: int) -> torch.Tensor | None:
+    """``x`` ``[n, ...]`` padded to ``[size, ...]`` by repeating its first row (None stays None)."""
+    if x is None or x.shape[0] == size:
+        return x
+    return torch.cat((x, x[:1].expand(size - x.shape[0], *x.shape[1:])), dim=0)
+
+
+# Module-level functions, so that every block (and every CompiledVLA) shares one code object and
+# dynamo's cache: a graph per input signature, not per module instance.
+def _vision(vision: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
+    return vision(pixels)
+
+
+def _block(
+    block: nn.Module,
+    h: torch.Tensor,
+    cos: torch.Tensor,
+    sin: torch.Tensor,
+    mask: torch.Tensor | None,
+) -> torch.Tensor:
+    return block(h, RopeAngles(cos, sin), mask)
+
+
+def _ddim(head: nn.Module, z: torch.Tensor, noise: torch.Tensor, steps: int) -> torch.Tensor:
+    return head.ddim(z, noise, steps)
+
+
+class CompiledVLA:
+    """The compiled inference stages of a :class:`~ac2vla_rl.models.DenseVLA` (module docstring).
+
+    Build it with :meth:`DenseVLA.compile_inference
+    <ac2vla_rl.models.DenseVLA.compile_inference>`, which also makes the model use it; the
+    policies do so with ``compile=True``.
+
+    Args:
+        vla: the dense network (its weights are read at every call, not copied).
+
+    Keyword Args:
+        mode: the ``torch.compile`` mode (:data:`COMPILE_MODES`); None is ``"reduce-overhead"``
+            (CUDA graphs) on CUDA and the default mode elsewhere.
+        buckets: the batch sizes to build graphs for (:data:`BATCH_BUCKETS`).
+
+    Attributes:
+        graphs: the distinct ``(stage, signature)`` pairs called so far; with static shapes each
+            is one compiled graph (the warm-up builds them).
+    """
+
+    def __init__(
+        self,
+        vla: DenseVLA,
+        *,
+        mode: str | None = None,
+        buckets: Sequence[int] = BATCH_BUCKETS,
+    ):
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"unknown compile mode {mode!r}; accepted: {COMPILE_MODES}")
+        buckets = tuple(int(b) for b in buckets)
+        if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(set(buckets)):
+            raise ValueError(f"buckets must be increasing positive sizes, got {buckets}")
+        self.vla = vla
+        self.device_type = vla.cognition.device.type
+        if mode is None:
+            mode = "reduce-overhead" if self.device_type == "cuda" else "default"
+        self.mode = mode
+        self.cudagraphs = mode == "reduce-overhead" and self.device_type == "cuda"
+        self.buckets = buckets
+        self.graphs: set[tuple[Any, ...]] = set()
+        dynamo = torch._dynamo.config
+        limit = max(getattr(dynamo, "recompile_limit", 8), RECOMPILE_LIMIT)
+        if hasattr(dynamo, "recompile_limit"):
+            dynamo.recompile_limit = limit
+        else:  # pragma: no cover - older torch
+            dynamo.cache_size_limit = limit
+        opts = {"dynamic": False, "mode": None if mode == "default" else mode}
+        self._opts = opts
+        self._extra: dict[Callable[..., Any], Callable[..., Any]] = {}
+        self._vision = torch.compile(_vision, **opts)
+        self._block = torch.compile(_block, **opts)
+        self._ddim = torch.compile(_ddim, **opts)
+        blocks = vla.backbone.blocks
+        #: callables ``block(h, angles, mask)`` in the backbone's order, each through the
+        #: shared compiled graph
+        self.blocks: list[Callable[..., torch.Tensor]] = [self._bind(block) for block in blocks]
+
+    def _bind(self, block: nn.Module) -> Callable[..., torch.Tensor]:
+        def run(h: torch.Tensor, angles: RopeAngles, mask: torch.Tensor | None) -> torch.Tensor:
+            return self.block(block, h, angles, mask)
+
+        return run
+
+    def _out(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        x = x[:n]
+        return x.clone() if self.cudagraphs else x
+
+    def _note(self, stage: str, *tensors: torch.Tensor | None, extra: Any = None) -> None:
+        sig = tuple(None if t is None else (tuple(t.shape), t.dtype) for t in tensors)
+        self.graphs.add((stage, sig, extra))
+
+    def vision(self, pixels: torch.Tensor) -> torch.Tensor:
+        """``VisionEncoder(pixels)`` ``[B, N_v, d]`` through the compiled graph."""
+        n = pixels.shape[0]
+        px = pad_batch(pixels, batch_bucket(n, self.buckets))
+        self._note("vision", px)
+        return self._out(self._vision(self.vla.vision, px), n)
+
+    def block(
+        self,
+        block: nn.Module,
+        h: torch.Tensor,
+        angles: RopeAngles,
+        mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """``block(h, angles, mask)`` through the shared compiled block graph (``angles``
+        per sample ``[B, ...]`` or shared ``[1, ...]``)."""
+        n = h.shape[0]
+        size = batch_bucket(n, self.buckets)
+        cos, sin = angles.cos, angles.sin
+        if cos.shape[0] == n:
+            cos, sin = pad_batch(cos, size), pad_batch(sin, size)
+        h, mask = pad_batch(h, size), pad_batch(mask, size)
+        self._note("block", h, cos, mask)
+        return self._out(self._block(block, h, cos, sin, mask), n)
+
+    def ddim(self, z: torch.Tensor, noise: torch.Tensor, steps: int) -> torch.Tensor:
+        """The head's DDIM loop (:meth:`DiffusionActionHead.ddim
+        <ac2vla_rl.models.DiffusionActionHead.ddim>`) as one compiled graph."""
+        n = z.shape[0]
+        size = batch_bucket(n, self.buckets)
+        z, noise = pad_batch(z, size), pad_batch(noise, size)
+        self._note("ddim", z, noise, extra=int(steps))
+        return self._out(self._ddim(self.vla.head, z, noise, int(steps)), n)
+
+    def call(self, stage: str, fn: Callable[..., Any], n: int, *args: Any) -> Any:
+        """``fn(*args)`` through its compiled graph (compiled once per ``fn``), every tensor in
+        ``args`` (nested in tuples, lists and named tuples too) being batch-first with batch
+        ``n``: they are padded to the bucket, and every tensor of the result is cut back to
+        ``n`` rows. ``fn`` must be batch-independent (row ``b`` of the result depends on row
+        ``b`` of the inputs only) and free of data-dependent Python control flow."""
+        compiled = self._extra.get(fn)
+        if compiled is None:
+            compiled = self._extra[fn] = torch.compile(fn, **self._opts)
+        size = batch_bucket(n, self.buckets)
+        padded = pytree.tree_map_only(torch.Tensor, lambda t: pad_batch(t, size), args)
+        leaves = [x for x in pytree.tree_leaves(padded) if isinstance(x, torch.Tensor)]
+        self._note(stage, *leaves)
+        out = compiled(*padded)
+        return pytree.tree_map_only(torch.Tensor, lambda t: self._out(t, n), out)
+
+    @property
+    def num_graphs(self) -> int:
+        """How many graphs the calls so far have built (one per :attr:`graphs` entry)."""
+        return len(self.graphs)
