@@ -3,7 +3,7 @@
 Prints three ratios (medians over interleaved repeats):
 
 1. wrapper overhead: per-step time of ``RobosuiteEnv.step`` against the raw robosuite env's
-   ``step`` on the same task, seed, render settings and actions (target: <= 3%);
+   ``step`` on the same task, seed, render settings and actions (target: <= 2%);
 2. rendering: offscreen frames/s with the fast settings (no multisampling, no reflections)
    against robosuite's defaults, at the same image size (target: >= 3x);
 3. collection: frames/s of a ``MultiSyncCollector`` over two env processes against one
@@ -49,8 +49,7 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
         env.reset()
         t0 = time.perf_counter()
         for a in actions_np:
-            env._make_gl_current()  # what the wrapper does too (several envs per process)
-            raw.step(a)
+            raw.step(a)  # one env in the process: its context stays current
         return (time.perf_counter() - t0) / steps
 
     def run_wrapped(episode_seed: int) -> float:
@@ -74,7 +73,7 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
         f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats, one robosuite instance: "
         f"raw robosuite {statistics.median(raw_times) * 1e3:.2f} ms/step, "
         f"RobosuiteEnv {statistics.median(env_times) * 1e3:.2f} ms/step, "
-        f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +3%)"
+        f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +2%)"
     )
     env.close()
 

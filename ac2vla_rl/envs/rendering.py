@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["EGL_HELP", "apply_fast_render", "ensure_gl_backend"]
+__all__ = ["EGL_HELP", "apply_fast_render", "ensure_gl_backend", "gl_context_is_current"]
 
 EGL_HELP = (
     "Offscreen rendering needs an EGL library (MUJOCO_GL=egl). On Debian/Ubuntu install it with "
@@ -59,3 +59,20 @@ def apply_fast_render(sim, *, multisampling: bool = False, reflections: bool = F
         ctx.con.free()
         ctx._set_mujoco_context_and_buffers()
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if reflections else 0
+
+
+def gl_context_is_current(gl_ctx) -> bool:
+    """True when robosuite's GL context object ``gl_ctx`` is the thread's current one.
+
+    Known for EGL (``eglGetCurrentContext``); for other backends it answers False, so the
+    caller makes the context current every time (always correct, a few microseconds more).
+    """
+    context = getattr(gl_ctx, "_context", None)
+    if context is None or os.environ.get("MUJOCO_GL", "egl") != "egl":
+        return False
+    try:
+        from OpenGL import EGL
+    except ImportError:  # pragma: no cover - EGL is what rendering here runs on
+        return False
+    current = EGL.eglGetCurrentContext()
+    return bool(current) and current.address == context.address

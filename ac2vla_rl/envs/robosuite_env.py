@@ -21,7 +21,12 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import ParallelEnv
 from torchrl.envs.common import _EnvPostInit, _EnvWrapper
 
-from ac2vla_rl.envs.rendering import EGL_HELP, apply_fast_render, ensure_gl_backend
+from ac2vla_rl.envs.rendering import (
+    EGL_HELP,
+    apply_fast_render,
+    ensure_gl_backend,
+    gl_context_is_current,
+)
 from ac2vla_rl.envs.tasks import PLACEMENTS, TASKS, TaskSpec, get_task, task_names
 
 ensure_gl_backend()
@@ -269,9 +274,10 @@ class RobosuiteWrapper(_EnvWrapper):
     def _make_gl_current(self) -> None:
         # robosuite renders into whichever GL context is current: with several envs in one
         # process (or after another env was freed) that is not this env's, and images come out
-        # garbled. Making ours current costs a few microseconds.
+        # garbled. So make ours current, but only when another one is (asking EGL which one
+        # is current is cheaper than switching at every step).
         ctx = self._render_ctx
-        if ctx is not None:
+        if ctx is not None and not gl_context_is_current(ctx.gl_ctx):
             ctx.gl_ctx.make_current()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

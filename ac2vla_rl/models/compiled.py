@@ -169,16 +169,31 @@ class CompiledVLA:
         x = x[:n]
         return x.clone() if self.cudagraphs else x
 
-    def _note(self, stage: str, *tensors: torch.Tensor | None, extra: Any = None) -> None:
-        sig = tuple(None if t is None else (tuple(t.shape), t.dtype) for t in tensors)
-        self.graphs.add((stage, sig, extra))
+    def _note(self, stage: str, *tensors: torch.Tensor | None, extra: Any = None) -> bool:
+        """Record the call's signature; True when it was seen before (its graph is built)."""
+        sig = (
+            stage,
+            tuple(None if t is None else (tuple(t.shape), t.dtype) for t in tensors),
+            extra,
+        )
+        if sig in self.graphs:
+            return True
+        self.graphs.add(sig)
+        return False
+
+    @staticmethod
+    def _run(seen: bool, fn, *args):
+        # ``seen`` is unused for now: dynamo evaluates every graph's guards on each call (tens of
+        # microseconds), which keeps a changed routing option or module from reusing a stale
+        # graph
+        return fn(*args)
 
     def vision(self, pixels: torch.Tensor) -> torch.Tensor:
         """``VisionEncoder(pixels)`` ``[B, N_v, d]`` through the compiled graph."""
         n = pixels.shape[0]
         px = pad_batch(pixels, batch_bucket(n, self.buckets))
-        self._note("vision", px)
-        return self._out(self._vision(self.vla.vision, px), n)
+        seen = self._note("vision", px)
+        return self._out(self._run(seen, self._vision, self.vla.vision, px), n)
 
     def block(
         self,
@@ -195,8 +210,8 @@ class CompiledVLA:
         if cos.shape[0] == n:
             cos, sin = pad_batch(cos, size), pad_batch(sin, size)
         h, mask = pad_batch(h, size), pad_batch(mask, size)
-        self._note("block", h, cos, mask)
-        return self._out(self._block(block, h, cos, sin, mask), n)
+        seen = self._note("block", h, cos, mask)
+        return self._out(self._run(seen, self._block, block, h, cos, sin, mask), n)
 
     def ddim(self, z: torch.Tensor, noise: torch.Tensor, steps: int) -> torch.Tensor:
         """The head's DDIM loop (:meth:`DiffusionActionHead.ddim
@@ -204,8 +219,8 @@ class CompiledVLA:
         n = z.shape[0]
         size = batch_bucket(n, self.buckets)
         z, noise = pad_batch(z, size), pad_batch(noise, size)
-        self._note("ddim", z, noise, extra=int(steps))
-        return self._out(self._ddim(self.vla.head, z, noise, int(steps)), n)
+        seen = self._note("ddim", z, noise, extra=int(steps))
+        return self._out(self._run(seen, self._ddim, self.vla.head, z, noise, int(steps)), n)
 
     def call(self, stage: str, fn: Callable[..., Any], n: int, *args: Any) -> Any:
         """``fn(*args)`` through its compiled graph (compiled once per ``fn``), every tensor in
@@ -219,8 +234,8 @@ class CompiledVLA:
         size = batch_bucket(n, self.buckets)
         padded = pytree.tree_map_only(torch.Tensor, lambda t: pad_batch(t, size), args)
         leaves = [x for x in pytree.tree_leaves(padded) if isinstance(x, torch.Tensor)]
-        self._note(stage, *leaves)
-        out = compiled(*padded)
+        seen = self._note(stage, *leaves)
+        out = self._run(seen, compiled, *padded)
         return pytree.tree_map_only(torch.Tensor, lambda t: self._out(t, n), out)
 
     @property
