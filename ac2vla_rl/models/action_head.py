@@ -234,7 +234,9 @@ class DiffusionActionHead(nn.Module):
         ts = ddim_timesteps(cfg.diffusion_steps, steps)
         x = noise.to(device=z.device, dtype=z.dtype)
         net = self.net
-        t_emb = net.t_mlp(timestep_embedding(torch.tensor(ts, device=z.device), net.width))
+        t_emb = net.t_mlp(
+            timestep_embedding(torch.tensor(ts, device=z.device), net.width).to(z.dtype)
+        )
         mods = net.modulations(net.z_proj(z)[None] + t_emb[:, None])  # [K, B, M]
         for k, t in enumerate(ts):
             eps = net.denoise(x, mods[k])

@@ -4,7 +4,9 @@ On a CPU at batch 1 an eager step is bound by per-operator overhead (``DESIGN.md
 CPU at batch 1"). :class:`CompiledVLA` compiles the three stages every step pays for, each as
 one graph per input signature (``dynamic=False``):
 
-- the vision encoder (patch embedding and position embeddings);
+- the vision encoder (patch embedding and position embeddings; the patch embedding as one
+  matrix product, :meth:`VisionEncoder.forward_matmul
+  <ac2vla_rl.models.VisionEncoder.forward_matmul>`);
 - one backbone block. The six blocks share one graph per shape: the compiled function takes the
   block as an argument and its weights are graph inputs, so a layer-gated backbone calls the
   same graph for whichever layers run, and a skipped layer is still not computed;
@@ -85,7 +87,7 @@ def pad_batch(x: torch.Tensor | None, size: int) -> torch.Tensor | None:
 # Module-level functions, so that every block (and every CompiledVLA) shares one code object and
 # dynamo's cache: a graph per input signature, not per module instance.
 def _vision(vision: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
-    return vision(pixels)
+    return vision.forward_matmul(pixels)
 
 
 def _block(

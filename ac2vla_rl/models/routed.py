@@ -507,7 +507,7 @@ class RoutedVLA(nn.Module):
             out = source.backbone(self, V[miss], E[miss], mm, proprio[miss], tmask, lmask)
             if out.token_mask is not None:
                 tmask = out.token_mask
-                token_scores = torch.ones(b, n_v, device=dev)
+                token_scores = torch.ones(b, n_v, device=dev, dtype=out.token_scores.dtype)
                 token_scores[miss] = out.token_scores
             z[miss] = out.z
             flops[miss] += out.flops.to(flops.dtype)
@@ -622,7 +622,7 @@ def _front(
     """Lines 1-9 of a step as one function (what the compiled path runs as one graph): vision
     and instruction tokens, the cache key and lookup, the gates."""
     t = routed.teacher
-    V = t.vision(pixels)
+    V = t.vision.forward_matmul(pixels)
     E, text_mask = t.text.lookup(task_id)
     look = None
     if "cache" in routed.axes:

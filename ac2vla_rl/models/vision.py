@@ -50,12 +50,32 @@ class VisionEncoder(nn.Module):
         g = self.config.grid
         return (self.row[:, None, :] + self.col[None, :, :]).reshape(g * g, -1)
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def forward_matmul(self, pixels: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` as one matrix product over the flattened patches instead of a
+        convolution (the same function up to float rounding; at batch 1 on a CPU the
+        convolution's dispatch costs more than its arithmetic). The compiled path uses it."""
+        self._check(pixels)
+        start, used = self._crop
+        if used != pixels.shape[-1]:
+            pixels = pixels[..., start : start + used, start : start + used]
+        b, g, p = pixels.shape[0], self.config.grid, self.config.patch_size
+        x = pixels.to(self.patch.weight.dtype) / 127.5 - 1.0
+        x = x.reshape(b, 3, g, p, g, p).permute(0, 2, 4, 1, 3, 5).reshape(b, g * g, 3 * p * p)
+        w = self.patch.weight.reshape(self.patch.out_channels, -1)
+        return (
+            torch.addmm(self.patch.bias, x.reshape(b * g * g, -1), w.t()).reshape(b, g * g, -1)
+            + self.position_embeddings()
+        )
+
+    def _check(self, pixels: torch.Tensor) -> None:
         if pixels.shape[-3:] != (3, self.config.image_size, self.config.image_size):
             raise ValueError(
                 f"pixels of shape {tuple(pixels.shape)}; expected [B, 3, {self.config.image_size}, "
                 f"{self.config.image_size}]"
             )
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        self._check(pixels)
         start, used = self._crop
         if used != pixels.shape[-1]:
             pixels = pixels[..., start : start + used, start : start + used]

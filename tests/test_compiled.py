@@ -1,0 +1,186 @@
+"""The compiled inference path: it computes what the eager path computes, and its graphs stay
+bounded.
+
+Equality is checked in float64: the teacher's DDIM head amplifies a one-ulp change of ``z`` in
+float32 to about 1e-4 in the actions (the eager path alone does that too), so float32 actions
+of two correct implementations need not agree to 1e-5; in float64 they agree to 1e-9 and a
+wrong graph differs by far more. Float32 is checked at the feature ``z``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from ac2vla_rl.keys import ACTION_CHUNK, CACHE, CACHE_HIT, LAYER_MASK, TOKEN_MASK
+from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models.compiled import BATCH_BUCKETS, CompiledVLA, batch_bucket, pad_batch
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
+
+CFG = VLAConfig(
+    image_size=32,
+    d_model=16,
+    n_heads=2,
+    n_layers=3,
+    head_width=16,
+    head_heads=2,
+    max_text_tokens=6,
+    text_dim=8,
+)
+
+
+def teacher(dtype: torch.dtype = torch.float64) -> DenseVLA:
+    torch.manual_seed(0)
+    vla = DenseVLA(CFG)
+    for p in vla.head.parameters():  # a non-zero head, so actions depend on everything
+        torch.nn.init.normal_(p, std=0.3)
+    return vla.to(dtype).eval()
+
+
+def frames(n: int, batch: int, *, pool: int | None = None, seed: int = 0) -> list[TensorDict]:
+    """``n`` steps of ``batch`` envs; with ``pool`` the images repeat (so cache keys match)."""
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (pool or n * batch, 3, 32, 32), dtype=torch.uint8, generator=g)
+    out = []
+    for t in range(n):
+        idx = torch.randint(0, images.shape[0], (batch,), generator=g)
+        out.append(
+            TensorDict(
+                {
+                    "pixels": images[idx],
+                    "proprio": torch.randn(batch, CFG.proprio_dim, generator=g),
+                    "task_id": torch.randint(0, 2, (batch, 1), generator=g),
+                    "prev_action": torch.rand(batch, 7, generator=g) * 2 - 1,
+                    "action_delta_norm": torch.zeros(batch, 1),
+                    "step_count": torch.full((batch, 1), t, dtype=torch.long),
+                },
+                [batch],
+            )
+        )
+    return out
+
+
+def rollout(policy, steps: list[TensorDict]) -> list[TensorDict]:
+    """The policy over the steps, carrying its cache state from step to step."""
+    state = None
+    if getattr(policy, "needs_cache", False):
+        state = policy.cache_transform().forward(steps[0].clone()).select(CACHE)
+    outs = []
+    for frame in steps:
+        td = frame.clone()
+        if state is not None:
+            td.update(state)
+        out = policy(td)
+        if state is not None:
+            state = out.get("next").select(CACHE).clone()
+        outs.append(out)
+    return outs
+
+
+def test_batch_bucket_rounds_up_to_the_next_bucket():
+    assert [batch_bucket(n) for n in (1, 2, 3, 5, 128, 129)] == [1, 2, 4, 8, 128, 256]
+    assert batch_bucket(3, (2, 6)) == 6
+    with pytest.raises(ValueError, match="batch size"):
+        batch_bucket(0)
+
+
+def test_pad_batch_repeats_the_first_row_and_keeps_none():
+    x = torch.arange(6.0).reshape(3, 2)
+    assert pad_batch(x, 5)[3:].tolist() == [[0.0, 1.0], [0.0, 1.0]]
+    assert pad_batch(x, 3) is x and pad_batch(None, 4) is None
+
+
+def test_compiled_vla_rejects_an_unknown_mode_or_bad_buckets():
+    with pytest.raises(ValueError, match="compile mode"):
+        CompiledVLA(teacher(), mode="fastest")
+    with pytest.raises(ValueError, match="buckets"):
+        CompiledVLA(teacher(), buckets=(4, 2))
+
+
+def test_vision_matmul_equals_the_convolution():
+    vla = teacher()
+    px = frames(1, 3)[0]["pixels"]
+    with torch.no_grad():
+        assert torch.allclose(vla.vision.forward_matmul(px), vla.vision(px), atol=1e-12)
+
+
+def test_compiled_dense_policy_equals_eager_in_float64():
+    eager = DenseVLAPolicy(teacher(), seed=0)
+    fast = DenseVLAPolicy(teacher(), seed=0, compile=True)
+    assert fast.compiled and not eager.compiled
+    steps = frames(3, 3)
+    for a, b in zip(rollout(eager, steps), rollout(fast, steps), strict=True):
+        assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9
+    # batch 3 runs in the bucket of 4: one graph per stage
+    assert {g[0] for g in fast.vla.compiled.graphs} == {"vision", "block", "ddim"}
+    assert fast.vla.compiled.num_graphs == 3
+
+
+def test_compiled_dense_feature_equals_eager_in_float32():
+    vla = teacher(torch.float32)
+    obs = frames(1, 2)[0]
+    args = (obs["pixels"], obs["proprio"], obs["task_id"])
+    with torch.no_grad():
+        z_eager = vla.forward_z(*args)
+        vla.compile_inference()
+        z_fast = vla.forward_z(*args)
+    assert (z_eager - z_fast).abs().max() < 1e-5
+
+
+def test_compiled_path_is_not_used_with_gradients_on():
+    vla = teacher(torch.float32)
+    vla.compile_inference()
+    obs = frames(1, 1)[0]
+    z = vla.forward_z(obs["pixels"], obs["proprio"], obs["task_id"])
+    assert z.requires_grad and vla.compiled.num_graphs == 0
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"mode": "routed", "num_layers_skipped": 1},
+        {"mode": "cache"},
+        {"mode": "tokens", "token_weighting": "cells"},
+        {"mode": "layers", "num_layers_skipped": 1},
+        {"mode": "routed", "cache_max_age": 2, "token_weighting": "cells"},
+        {"method": "fastv-style", "fastv_layer": 1},
+        {"method": "visual-similarity-cache"},
+    ],
+    ids=lambda o: "-".join(str(v) for v in o.values()),
+)
+def test_compiled_routed_policy_equals_eager_in_float64(options):
+    def make(compile):
+        torch.manual_seed(1)
+        return RoutedVLAPolicy(teacher(), seed=0, compile=compile, **options).double()
+
+    eager, fast = make(False), make(True)
+    steps = frames(6, 3, pool=4)  # repeated images: cache hits and a changing sub-batch
+    outs_e, outs_f = rollout(eager, steps), rollout(fast, steps)
+    for a, b in zip(outs_e, outs_f, strict=True):
+        for key in (CACHE_HIT, TOKEN_MASK, LAYER_MASK):
+            assert torch.equal(a[key], b[key]), key
+        assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9
+    if "cache" in eager.model.axes:
+        assert any(bool(o[CACHE_HIT].any()) for o in outs_e)  # the check covered hits
+
+
+def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch():
+    torch.manual_seed(1)
+    policy = RoutedVLAPolicy(
+        teacher(torch.float32), seed=0, compile=True, mode="routed", num_layers_skipped=1
+    )
+    steps = frames(200, 4, pool=6)
+    torch._dynamo.utils.counters.clear()
+    outs = rollout(policy, steps)
+    misses = {int((~o[CACHE_HIT]).sum()) for o in outs}
+    assert len(misses - {0}) >= 3  # the sub-batch of misses did change
+    graphs = policy.vla.compiled.graphs
+    # front and head: the batch of 4. Blocks: the sub-batch buckets 1, 2 and 4, times the
+    # sequences (one per task's instruction length, and the padded one of a mixed sub-batch)
+    buckets = {b for b in BATCH_BUCKETS if b <= 4}
+    sequences = 2 + 1
+    assert {g[0] for g in graphs} == {"front", "block", "ddim"}
+    assert len([g for g in graphs if g[0] == "block"]) <= len(buckets) * sequences
+    assert policy.vla.compiled.num_graphs <= 2 + len(buckets) * sequences
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= policy.vla.compiled.num_graphs
