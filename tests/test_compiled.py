@@ -184,3 +184,14 @@ def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch()
     assert len([g for g in graphs if g[0] == "block"]) <= len(buckets) * sequences
     assert policy.vla.compiled.num_graphs <= 2 + len(buckets) * sequences
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= policy.vla.compiled.num_graphs
+
+
+def test_a_pickled_compiled_policy_compiles_again_and_acts_alike():
+    import pickle
+
+    policy = DenseVLAPolicy(teacher(), seed=0, compile=True)
+    copy = pickle.loads(pickle.dumps(policy))  # what a spawned evaluation worker receives
+    assert copy.compiled and copy.vla.compiled is not policy.vla.compiled
+    steps = frames(2, 1)
+    for a, b in zip(rollout(policy, steps), rollout(copy, steps), strict=True):
+        assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9

@@ -43,6 +43,13 @@ class EvaluateOptions:
     ensemble: bool = field(
         default=False, metadata={"help": "CogACT adaptive ensembling of overlapping chunks"}
     )
+    compile: bool = field(
+        default=False,
+        metadata={
+            "help": "run the policy through compiled graphs (torch.compile; the first steps of "
+            "each worker build them)"
+        },
+    )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
     router: str | None = field(
         default="default",
@@ -73,11 +80,14 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             router,
             r if router is None else None,
             ensemble=opts.ensemble,
+            compile=opts.compile,
             **explicit_options(EvaluateOptions, argv, r),
         )
         r = base.routing
     else:
-        base = DenseVLAPolicy.from_checkpoint(opts.checkpoint, ensemble=opts.ensemble)
+        base = DenseVLAPolicy.from_checkpoint(
+            opts.checkpoint, ensemble=opts.ensemble, compile=opts.compile
+        )
     policy = TimedPolicy(BlindPolicy(base) if opts.blind else base)  # latency_ms per step
     image_size = base.config.image_size
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")

@@ -106,6 +106,21 @@ class DenseVLA(nn.Module):
         self._compiled = CompiledVLA(self, mode=mode, **kwargs)
         return self._compiled
 
+    def __getstate__(self) -> dict[str, Any]:
+        # compiled graphs do not pickle: a copy (a spawned worker's policy) compiles anew
+        state = dict(self.__dict__)
+        c = state.pop("_compiled", None)
+        state["_compiled"] = None
+        state["_compile_args"] = None if c is None else (c.mode, c.buckets)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        args = state.pop("_compile_args", None)
+        super().__setstate__(state)
+        if args is not None:
+            mode, buckets = args
+            self.compile_inference(mode=None if mode == "default" else mode, buckets=buckets)
+
     @property
     def compiled(self) -> CompiledVLA | None:
         """The compiled stages (:meth:`compile_inference`), None when eager."""
