@@ -331,24 +331,20 @@ def cache_update(
     Returns:
         the new ``(z, key, valid, age)``.
     """
-    b, k = valid.shape
-    rows = torch.arange(b, device=valid.device)
+    # selections only (no boolean indexing, so it compiles to one graph with static shapes)
+    slots = torch.arange(valid.shape[1], device=valid.device)
     age = torch.where(valid, age + 1, torch.zeros_like(age))
-    age = age.clone()
-    if refresh_hits:
-        refreshed = hit_slot >= 0
-        age[rows[refreshed], hit_slot[refreshed]] = 0
+    if refresh_hits:  # hit_slot -1 (a miss) matches no slot
+        age = torch.where(slots == hit_slot.reshape(-1, 1), torch.zeros_like(age), age)
     # the slot to write: the one holding the same (expired) key, else a free one, else the oldest
     free = ~valid
     oldest = torch.where(valid, age, torch.full_like(age, -1)).argmax(-1)
     target = torch.where(free.any(-1), free.to(torch.int8).argmax(-1), oldest)
     same = valid & (key == query[:, None, :]).all(-1)
     target = torch.where(same.any(-1), same.to(torch.int8).argmax(-1), target)
-    w = write.reshape(-1)
-    r, t = rows[w], target[w]
-    z, key, valid = z.clone(), key.clone(), valid.clone()
-    z[r, t] = new_z[w].to(z.dtype)
-    key[r, t] = query[w]
-    valid[r, t] = True
-    age[r, t] = 0
+    put = (slots == target[:, None]) & write.reshape(-1, 1)  # [B, K]
+    z = torch.where(put[..., None], new_z[:, None].to(z.dtype), z)
+    key = torch.where(put[..., None], query[:, None], key)
+    valid = valid | put
+    age = torch.where(put, torch.zeros_like(age), age)
     return z, key, valid, age

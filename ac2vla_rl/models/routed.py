@@ -509,12 +509,18 @@ class RoutedVLA(nn.Module):
                 tmask = out.token_mask
                 token_scores = torch.ones(b, n_v, device=dev, dtype=out.token_scores.dtype)
                 token_scores[miss] = out.token_scores
-            z[miss] = out.z
-            flops[miss] += out.flops.to(flops.dtype)
-            if tmask is not None:
-                token_mask[miss] = tmask
-            if lmask is not None:
-                layer_mask[miss] = lmask
+            if miss.numel() == b:  # no hit: the sub-batch is the batch
+                z = out.z.to(z.dtype)
+                flops += out.flops.to(flops.dtype)
+                token_mask = token_mask if tmask is None else tmask
+                layer_mask = layer_mask if lmask is None else lmask
+            else:
+                z[miss] = out.z
+                flops[miss] += out.flops.to(flops.dtype)
+                if tmask is not None:
+                    token_mask[miss] = tmask
+                if lmask is not None:
+                    layer_mask[miss] = lmask
         if bool(hit.any()):
             z[hit] = look.z[hit].to(z.dtype)
             flops[hit] -= proprio_token_flops(cfg)  # the proprio token was not built
