@@ -35,43 +35,39 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
     """Raw ``robosuite`` steps against ``RobosuiteEnv.step`` on the *same* robosuite instance.
 
     Both paths step the very env the wrapper holds (same model, render context and settings),
-    from the same seeded initial state with the same actions, so the difference is the wrapper.
+    alternating step by step in one episode with the same actions, so the difference is the
+    wrapper (its action check, observation reading and TorchRL's step bookkeeping).
     """
     from ac2vla_rl.envs import RobosuiteEnv
 
     env = RobosuiteEnv(task, image_size=image_size)
     raw = env._env
     actions = torch.rand(steps, 7, generator=torch.Generator().manual_seed(seed)) * 2 - 1
-    actions_np = actions.double().numpy()
 
-    def run_raw(episode_seed: int) -> float:
-        env.set_seed(episode_seed)
-        env.reset()
-        t0 = time.perf_counter()
-        for a in actions_np:
-            raw.step(a)  # one env in the process: its context stays current
-        return (time.perf_counter() - t0) / steps
-
-    def run_wrapped(episode_seed: int) -> float:
-        env.set_seed(episode_seed)
-        td = env.reset()
-        t0 = time.perf_counter()
-        for a in actions:
-            td = env.step(td.set(ACTION, a)).get("next")
-        return (time.perf_counter() - t0) / steps
-
+    # raw and wrapped steps alternate step by step on the one env (which goes first flips at
+    # every pair), so drifts in machine load, which on a shared machine last seconds, hit both
     raw_times, env_times = [], []
-    run_raw(seed), run_wrapped(seed)  # warm-up
-    for r in range(repeats):
-        # alternate which runs first, so drifts in machine load hit both alike
-        order = [run_raw, run_wrapped] if r % 2 == 0 else [run_wrapped, run_raw]
-        out = {fn: fn(seed + r) for fn in order}
-        raw_times.append(out[run_raw])
-        env_times.append(out[run_wrapped])
+    for r in range(repeats + 1):  # the first pass is a warm-up
+        env.set_seed(seed + r)
+        td = env.reset()
+        raw_t, env_t = [], []
+        for i in range(0, steps, 2):
+            for which in ((0, 1) if (i // 2) % 2 == 0 else (1, 0)):
+                a = actions[(i + which) % steps]
+                t0 = time.perf_counter()
+                if which == 0:
+                    raw.step(a.double().numpy())  # one env in the process: its context is current
+                else:
+                    td = env.step(td.set(ACTION, a)).get("next")
+                (raw_t if which == 0 else env_t).append(time.perf_counter() - t0)
+        if r:
+            raw_times.append(statistics.fmean(raw_t))
+            env_times.append(statistics.fmean(env_t))
     ratio = _median_ratio(env_times, raw_times)
     print(
-        f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats, one robosuite instance: "
-        f"raw robosuite {statistics.median(raw_times) * 1e3:.2f} ms/step, "
+        f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats, one robosuite instance, "
+        f"raw and wrapped steps alternating: raw robosuite "
+        f"{statistics.median(raw_times) * 1e3:.2f} ms/step, "
         f"RobosuiteEnv {statistics.median(env_times) * 1e3:.2f} ms/step, "
         f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +2%)"
     )

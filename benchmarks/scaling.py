@@ -2,7 +2,7 @@
 
 From a base configuration (the shipped teacher's shape: width 192, depth 6, 100 vision tokens
 at 84 px, batch 1) one axis changes at a time: width (``--widths``), depth (``--depths``), vision
-tokens (``--images``: 84 px = 100 tokens, 168 px = 400) and env batch (``--batches``), plus the
+tokens (``--images``: 84 px = 100 tokens, 160 px = 400) and env batch (``--batches``), plus the
 largest configuration (``--largest``). For each, a random-weight teacher is timed against its
 routed policy at fixed budgets: an untrained router, keep ratio 0.4, a third of the layers
 skipped, no cache (``mode="tokens+layers"``, so that the share does not depend on how often a
@@ -36,7 +36,7 @@ from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 def config(width: int, depth: int, image: int) -> VLAConfig:
     """The teacher's shape with ``width`` (32-wide heads, as the teacher's 192 / 6), ``depth``
-    layers and ``image`` px (patch 8: 84 px -> 100 tokens, 168 px -> 400)."""
+    layers and ``image`` px (patch 8: 84 px -> 100 tokens, 160 px -> 400)."""
     return VLAConfig(d_model=width, n_heads=max(1, width // 32), n_layers=depth, image_size=image)
 
 
@@ -122,7 +122,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--widths", type=int, nargs="+", default=[192, 384, 768, 1024])
     parser.add_argument("--depths", type=int, nargs="+", default=[6, 12, 24])
-    parser.add_argument("--images", type=int, nargs="+", default=[84, 168])
+    parser.add_argument("--images", type=int, nargs="+", default=[84, 160])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument(
         "--largest",
