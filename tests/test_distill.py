@@ -157,13 +157,17 @@ def test_training_leaves_the_teacher_bit_identical():
 
 
 # -- the relaxations ---------------------------------------------------------------------
-@pytest.mark.parametrize("weighting", ["none", "cells"])
-def test_hard_in_the_loop_forward_equals_the_routed_inference_forward(weighting):
+@pytest.mark.parametrize(
+    "weighting,prune_after", [("none", 0), ("cells", 0), ("cells", 1), ("none", 2)]
+)
+def test_hard_in_the_loop_forward_equals_the_routed_inference_forward(weighting, prune_after):
     from ac2vla_rl.distill.student import relaxed_token_weights
 
     torch.manual_seed(0)
     teacher = DenseVLA(VLAConfig(**TINY)).double().eval()
-    routing = RoutingConfig(keep_ratio=0.3, num_layers_skipped=1, token_weighting=weighting)
+    routing = RoutingConfig(
+        keep_ratio=0.3, num_layers_skipped=1, token_weighting=weighting, prune_after=prune_after
+    )
     routed = RoutedVLA(teacher, routing=routing)
     td = frames(3, teacher.config)
     V = teacher.encode_vision(td["pixels"]).double()
@@ -178,7 +182,7 @@ def test_hard_in_the_loop_forward_equals_the_routed_inference_forward(weighting)
         torch.testing.assert_close(weights, keep.double() + scores - scores.detach())
     else:  # kept keys weigh their cell sizes, which sum to the full token count
         assert float(weights.detach().sum(-1).min()) == teacher.config.n_vision
-    z_train = keyweighted_z(teacher, V, E, mask, proprio, weights, alpha)
+    z_train = keyweighted_z(teacher, V, E, mask, proprio, weights, alpha, prune_after)
     lmask = alpha.detach().bool()
     z_infer, _ = routed.backbone_z(V, E, mask, proprio, keep, lmask)
     torch.testing.assert_close(z_train, z_infer, atol=1e-10, rtol=0)

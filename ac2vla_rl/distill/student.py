@@ -107,22 +107,25 @@ def keyweighted_z(
     proprio: torch.Tensor,
     token_weights: torch.Tensor | None,
     layer_alpha: torch.Tensor | None,
+    prune_after: int = 0,
 ) -> torch.Tensor:
     """``z`` of the full-length sequence with vision-key weights ``token_weights`` ``[B, N_v]``
     (None: all 1) and layer gates ``layer_alpha`` ``[B, L]`` (None: every layer), both
-    differentiable."""
+    differentiable. The first ``prune_after`` layers attend to every token (the key weights
+    apply from that layer on, as ``RoutingConfig.prune_after`` prunes at inference)."""
     tokens, positions, kpm = teacher.assemble(V, E, text_mask, proprio)
     b, s = tokens.shape[:2]
     m = torch.ones(b, s, device=tokens.device, dtype=tokens.dtype)
     if kpm is not None:
         m = m * kpm.to(m.dtype)
+    m_all = m
     if token_weights is not None:
         n_v = V.shape[1]
         m = torch.cat((m[:, :n_v] * token_weights.to(m.dtype), m[:, n_v:]), dim=1)
     angles = teacher.backbone.rope(positions, tokens.dtype)
     h = tokens
     for layer, block in enumerate(teacher.backbone.blocks):
-        f = keyweighted_block(block, h, angles, m)
+        f = keyweighted_block(block, h, angles, m_all if layer < prune_after else m)
         h = f if layer_alpha is None else gated_residual(h, f, layer_alpha[:, layer])
     return teacher.backbone.ln_f(h[:, -1])
 
@@ -200,10 +203,15 @@ def student_forward(
     if out.layer_probs is not None:
         alpha = relaxed_layer_alpha(out.layer_probs, routed.routing, layer_relaxation)
     if token_relaxation == "scale":
+        if routed.routing.prune_after:
+            raise ValueError(
+                "token relaxation 'scale' scales the tokens before the backbone and cannot "
+                "prune after a layer (routing.prune_after > 0): use 'st' or 'soft'"
+            )
         z = routed.soft_z(V, E, text_mask, proprio, out.token_scores, alpha)
     else:
         weights = None
         if out.token_scores is not None:
             weights = relaxed_token_weights(out.token_scores, routed.routing, token_relaxation)
-        z = keyweighted_z(t, V, E, text_mask, proprio, weights, alpha)
+        z = keyweighted_z(t, V, E, text_mask, proprio, weights, alpha, routed.routing.prune_after)
     return StudentOut(z, out.p_cache, out.token_scores, out.layer_probs)

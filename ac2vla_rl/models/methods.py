@@ -135,8 +135,15 @@ class GateSource:
         """``z`` and FLOPs of the compacted (``token_mask``), layer-gated (``layer_mask``)
         backbone."""
         z, n_tok = routed.backbone_z(V, E, text_mask, proprio, token_mask, layer_mask)
-        runs = routed.config.n_layers if layer_mask is None else layer_mask.sum(-1)
-        return BackboneOut(z, gated_backbone_flops(routed.config, n_tok, runs))
+        cfg = routed.config
+        if n_tok.dim() == 2:  # pruned after routing.prune_after layers: tokens before, after
+            p = routed.routing.prune_after
+            first = p if layer_mask is None else layer_mask[:, :p].sum(-1)
+            later = cfg.n_layers - p if layer_mask is None else layer_mask[:, p:].sum(-1)
+            flops = gated_backbone_flops(cfg, n_tok[:, 0], first)
+            return BackboneOut(z, flops + gated_backbone_flops(cfg, n_tok[:, 1], later))
+        runs = cfg.n_layers if layer_mask is None else layer_mask.sum(-1)
+        return BackboneOut(z, gated_backbone_flops(cfg, n_tok, runs))
 
 
 class RouterGates(GateSource):

@@ -74,6 +74,7 @@ from ac2vla_rl.models.flops import (
 )
 from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.methods import Gates, gate_source
+from ac2vla_rl.models.rope import RopeAngles
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, RouterOutput
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.stage_timer import StageTimer
@@ -227,6 +228,8 @@ class RoutedVLA(nn.Module):
         n = routing.num_layers_skipped
         if n is not None and not 0 <= n < L:
             raise ValueError(f"num_layers_skipped must be in [0, {L - 1}], got {n}")
+        if not 0 <= routing.prune_after < L:
+            raise ValueError(f"prune_after must be in [0, {L - 1}], got {routing.prune_after}")
         if routing.method == "fastv-style" and not 0 <= routing.fastv_layer < L:
             raise ValueError(f"fastv_layer must be in [0, {L - 1}], got {routing.fastv_layer}")
         for layer in routing.static_drop or ():
@@ -364,6 +367,8 @@ class RoutedVLA(nn.Module):
         (``layer_mask``); returns ``z`` and the tokens in the sequence per sample ``[B]``."""
         t = self.teacher
         n_text = E.shape[1]
+        if token_mask is not None and self.routing.prune_after > 0:
+            return self._late_pruned_z(V, E, text_mask, proprio, token_mask, layer_mask)
         if token_mask is not None:
             packed = compact(V, token_mask)
             positions = rope_align(packed.index, packed.n_orig, n_text)
@@ -393,6 +398,50 @@ class RoutedVLA(nn.Module):
         if timer is not None:
             timer.lap("gated blocks")
         return z, n_tok
+
+    def _late_pruned_z(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        token_mask: torch.Tensor,
+        layer_mask: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`backbone_z` with ``routing.prune_after = p > 0``: the first ``p`` (gated)
+        layers on the full sequence, then ``Compact`` of the hidden states (the kept vision
+        tokens and every other token, their RoPE angles gathered with them: the same
+        coordinates as in the dense sequence), then the other layers. Returns ``z`` and the
+        tokens per sample ``[B, 2]`` (before and after the pruning)."""
+        t = self.teacher
+        p = self.routing.prune_after
+        n_v = V.shape[1]
+        tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
+        b = tokens.shape[0]
+        angles = t.backbone.rope(positions, tokens.dtype)
+        if angles.cos.shape[0] != b:
+            angles = RopeAngles(angles.cos.expand(b, -1, -1, -1), angles.sin.expand(b, -1, -1, -1))
+        blocks = t.inference_blocks()
+        first = None if layer_mask is None else layer_mask[:, :p]
+        h = run_gated_blocks(blocks[:p], tokens, angles, kpm, first)
+        n_full = torch.full((b,), h.shape[1], device=V.device) if kpm is None else kpm.sum(-1)
+        rest = torch.ones(b, h.shape[1] - n_v, dtype=torch.bool, device=h.device)
+        packed = compact(h, torch.cat((token_mask, rest), dim=1))
+        idx = packed.index  # [B, S'], the same count in every row
+        h = packed.tokens
+        gather = idx[:, None, :, None].expand(-1, 1, -1, angles.cos.shape[-1])
+        angles = RopeAngles(angles.cos.gather(2, gather), angles.sin.gather(2, gather))
+        kpm = None if kpm is None else kpm.gather(1, idx)
+        attn_mask = kpm
+        if self.routing.token_weighting == "cells":
+            k = int(token_mask[0].sum())
+            bias = torch.zeros(h.shape[:2], device=V.device, dtype=h.dtype)
+            bias[:, :k] = cell_key_bias(cell_sizes(token_mask).gather(1, idx[:, :k]).to(h.dtype))
+            attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
+        later = None if layer_mask is None else layer_mask[:, p:]
+        h = run_gated_blocks(blocks[p:], h, angles, attn_mask, later)
+        n_pruned = torch.full_like(n_full, h.shape[1]) if kpm is None else kpm.sum(-1)
+        return t.backbone.ln_f(h[:, -1]), torch.stack((n_full, n_pruned), dim=-1)
 
     def soft_z(
         self,

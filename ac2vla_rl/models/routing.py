@@ -130,6 +130,14 @@ class RoutingConfig:
             "(none: no limit)"
         },
     )
+    #: the token axis prunes after this many backbone layers: they run on every vision token
+    #: (and the layer gates still apply to them), then Compact and RoPEAlign keep the chosen
+    #: tokens' hidden states for the remaining layers (0: the paper's pruning before the
+    #: backbone). The kept tokens have then attended to the pruned ones once
+    prune_after: int = field(
+        default=0,
+        metadata={"help": "backbone layers that run on all vision tokens before the pruning"},
+    )
     #: cache slots K per env (the env's CognitionCacheTransform(slots=K))
     cache_slots: int = field(default=4, metadata={"help": "cognition-cache slots per env"})
     #: fastv-style: full layers before ranking the vision tokens
@@ -170,6 +178,8 @@ class RoutingConfig:
                 raise ValueError(f"{name} must be >= 0 or None, got {value}")
         if self.cache_max_age is not None and self.cache_max_age < 1:
             raise ValueError(f"cache_max_age must be >= 1 or None, got {self.cache_max_age}")
+        if self.prune_after < 0:
+            raise ValueError(f"prune_after must be >= 0, got {self.prune_after}")
         if self.cache_slots < 1:
             raise ValueError(f"cache_slots must be >= 1, got {self.cache_slots}")
         if self.fastv_layer < 0:
