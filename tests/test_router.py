@@ -26,7 +26,7 @@ from ac2vla_rl.models.layer_skip import bin_gate, gated_residual, run_gated_bloc
 from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, pool_vision
-from ac2vla_rl.models.routing import METHODS, parse_axes
+from ac2vla_rl.models.routing import METHODS, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.transforms import ActionContextTransform
 
@@ -316,6 +316,33 @@ def test_flop_counter_drops_with_tokens_kept_and_layers_run_and_matches_route_fl
     for keep in (0.5, 0.2):
         assert backbone[1.0, 0] - backbone[keep, 0] == 6 * (per_layer(1.0) - per_layer(keep))
     assert backbone[0.2, 4] < 0.2 * f_dense
+
+
+@pytest.mark.parametrize("prune_after", [1, 3])
+def test_pruning_after_layers_runs_them_on_every_token_and_counts_each_segment(prune_after):
+    teacher = tiny_teacher(n_layers=6, d_model=64, n_heads=4)
+    td = obs(1)
+    kw = {"mode": "tokens+layers", "keep_ratio": 0.2, "num_layers_skipped": 2, "seed": 0}
+    early = RoutedVLAPolicy(teacher, **kw)
+    late = RoutedVLAPolicy(teacher, prune_after=prune_after, **kw)
+    out = late(td.clone())
+    measured = _count(lambda: late(td.clone()))
+    assert abs(out["route", "flops"].item() - measured) / measured < 0.02
+    d = teacher.config.d_model
+    n_text = teacher.text.mask[td["task_id"].item()].sum().item()
+
+    def per_layer(n_vision: int) -> int:
+        s = n_vision + n_text + 2
+        return 2 * s * d * d * 12 + 4 * s * s * d
+
+    # the layers before the pruning that ran, on all 100 vision tokens instead of the 20 kept
+    runs_before = int(out["route", "layer_mask"].reshape(-1)[:prune_after].sum())
+    extra = runs_before * (per_layer(100) - per_layer(20))
+    assert measured - _count(lambda: early(td.clone())) == extra
+    with pytest.raises(ValueError, match="prune_after"):
+        RoutedVLAPolicy(teacher, prune_after=6)
+    with pytest.raises(ValueError, match="prune_after"):
+        RoutingConfig(prune_after=-1)
 
 
 def test_cache_hit_counts_no_backbone_flops_and_returns_the_stored_z():
