@@ -52,7 +52,7 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
         td = env.reset()
         raw_t, env_t = [], []
         for i in range(0, steps, 2):
-            for which in ((0, 1) if (i // 2) % 2 == 0 else (1, 0)):
+            for which in (0, 1) if (i // 2) % 2 == 0 else (1, 0):
                 a = actions[(i + which) % steps]
                 t0 = time.perf_counter()
                 if which == 0:
