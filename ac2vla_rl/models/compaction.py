@@ -41,13 +41,14 @@ from typing import NamedTuple
 
 import torch
 
-from ac2vla_rl.models.rope import default_positions
+from ac2vla_rl.models.rope import RopeAngles, default_positions
 
 __all__ = [
     "Compacted",
     "cell_key_bias",
     "cell_sizes",
     "compact",
+    "compact_hidden",
     "keep_count",
     "rope_align",
     "soft_token_scale",
@@ -147,6 +148,27 @@ def compact(tokens: torch.Tensor, mask: torch.Tensor, min_keep: int = 1) -> Comp
         order = torch.where(valid, order, torch.zeros_like(order))
     kept = tokens.gather(1, order[..., None].expand(b, n_keep, d))
     return Compacted(kept, order, n, valid)
+
+
+def compact_hidden(
+    h: torch.Tensor, keep: torch.Tensor, angles: RopeAngles, kpm: torch.Tensor | None
+) -> tuple[torch.Tensor, RopeAngles, torch.Tensor | None, torch.Tensor]:
+    """:func:`compact` in the middle of the backbone: the hidden states ``h`` ``[B, S, d]`` keep
+    the vision tokens ``keep`` marks (bool ``[B, N_v]``, the first ``N_v`` positions, the same
+    count per row) and every other token, with their RoPE ``angles`` (``[B, ...]`` or shared
+    ``[1, ...]``) and key-padding mask ``kpm`` gathered with them: each kept token keeps the
+    rotary coordinate it had in the dense sequence (the alignment of eqs. rope_patch and
+    rope_text). Returns ``(h', angles', kpm', index [B, S'])``."""
+    b, s = h.shape[:2]
+    rest = torch.ones(b, s - keep.shape[1], dtype=torch.bool, device=h.device)
+    packed = compact(h, torch.cat((keep, rest), dim=1))
+    idx = packed.index
+    cos, sin = angles.cos, angles.sin
+    if cos.shape[0] != b:
+        cos, sin = cos.expand(b, -1, -1, -1), sin.expand(b, -1, -1, -1)
+    gather = idx[:, None, :, None].expand(-1, 1, -1, cos.shape[-1])
+    angles = RopeAngles(cos.gather(2, gather), sin.gather(2, gather))
+    return packed.tokens, angles, None if kpm is None else kpm.gather(1, idx), idx
 
 
 def rope_align(index: torch.Tensor, n_orig: int, n_text: int, n_extra: int = 2) -> torch.Tensor:

@@ -36,7 +36,7 @@ import torch
 
 from ac2vla_rl.models.backbone import Block
 from ac2vla_rl.models.cache import quantize_delta_norm
-from ac2vla_rl.models.compaction import compact, topk_mask
+from ac2vla_rl.models.compaction import compact_hidden, topk_mask
 from ac2vla_rl.models.flops import fastv_backbone_flops, gated_backbone_flops
 from ac2vla_rl.models.layer_skip import bin_gate
 from ac2vla_rl.models.rope import RopeAngles
@@ -235,23 +235,14 @@ class FastVGates(GateSource):
         layer = routed.routing.fastv_layer
         n_v = V.shape[1]
         tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        b = tokens.shape[0]
         angles = t.backbone.rope(positions, tokens.dtype)
-        if angles.cos.shape[0] != b:
-            angles = RopeAngles(angles.cos.expand(b, -1, -1, -1), angles.sin.expand(b, -1, -1, -1))
         blocks = t.backbone.blocks
         h = tokens
         for block in blocks[:layer]:
             h = block(h, angles, kpm)
         h, attn = block_with_last_attention(blocks[layer], h, angles, kpm)
         keep = fastv_keep(attn, n_v, routed.routing.keep_ratio)
-        rest = torch.ones(b, h.shape[1] - n_v, dtype=torch.bool, device=h.device)
-        packed = compact(h, torch.cat((keep, rest), dim=1))
-        idx = packed.index  # [B, S'] same count for all rows
-        h = packed.tokens
-        gather = idx[:, None, :, None].expand(-1, 1, -1, angles.cos.shape[-1])
-        angles = RopeAngles(angles.cos.gather(2, gather), angles.sin.gather(2, gather))
-        kpm = None if kpm is None else kpm.gather(1, idx)
+        h, angles, kpm, _ = compact_hidden(h, keep, angles, kpm)
         for block in blocks[layer + 1 :]:
             h = block(h, angles, kpm)
         scores = attn[:, :n_v] / attn[:, :n_v].amax(-1, keepdim=True).clamp_min(1e-12)

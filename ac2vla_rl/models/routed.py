@@ -61,6 +61,7 @@ from ac2vla_rl.models.compaction import (
     cell_key_bias,
     cell_sizes,
     compact,
+    compact_hidden,
     keep_count,
     rope_align,
     soft_token_scale,
@@ -74,7 +75,6 @@ from ac2vla_rl.models.flops import (
 )
 from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.methods import Gates, gate_source
-from ac2vla_rl.models.rope import RopeAngles
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, RouterOutput
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.stage_timer import StageTimer
@@ -415,23 +415,14 @@ class RoutedVLA(nn.Module):
         tokens per sample ``[B, 2]`` (before and after the pruning)."""
         t = self.teacher
         p = self.routing.prune_after
-        n_v = V.shape[1]
         tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
         b = tokens.shape[0]
         angles = t.backbone.rope(positions, tokens.dtype)
-        if angles.cos.shape[0] != b:
-            angles = RopeAngles(angles.cos.expand(b, -1, -1, -1), angles.sin.expand(b, -1, -1, -1))
         blocks = t.inference_blocks()
         first = None if layer_mask is None else layer_mask[:, :p]
         h = run_gated_blocks(blocks[:p], tokens, angles, kpm, first)
         n_full = torch.full((b,), h.shape[1], device=V.device) if kpm is None else kpm.sum(-1)
-        rest = torch.ones(b, h.shape[1] - n_v, dtype=torch.bool, device=h.device)
-        packed = compact(h, torch.cat((token_mask, rest), dim=1))
-        idx = packed.index  # [B, S'], the same count in every row
-        h = packed.tokens
-        gather = idx[:, None, :, None].expand(-1, 1, -1, angles.cos.shape[-1])
-        angles = RopeAngles(angles.cos.gather(2, gather), angles.sin.gather(2, gather))
-        kpm = None if kpm is None else kpm.gather(1, idx)
+        h, angles, kpm, idx = compact_hidden(h, token_mask, angles, kpm)
         attn_mask = kpm
         if self.routing.token_weighting == "cells":
             k = int(token_mask[0].sum())
