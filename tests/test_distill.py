@@ -105,6 +105,31 @@ def test_each_loss_has_its_hand_computed_value():
         total_loss({"bogus": torch.tensor(1.0)}, LossWeights())
 
 
+def test_gripper_turning_frames_weigh_more_in_the_distillation_terms():
+    from ac2vla_rl.distill.losses import gripper_change_weights
+
+    open_ = torch.tensor([[0.0, 1.0]] * 6)  # a chunk of 6 actions, gripper entry last
+    closing = torch.tensor([[0.0, 1.0]] * 2 + [[0.0, -1.0]] * 4)
+    late = torch.tensor([[0.0, 1.0]] * 5 + [[0.0, -1.0]])  # turns after the horizon of 4
+    chunks = torch.stack((open_, closing, late))
+    prev = torch.tensor([[0.0, 1.0]] * 3)
+    w = gripper_change_weights(chunks, prev, 3.0)
+    assert w.tolist() == [1.0, 4.0, 1.0]
+    # weighted means: per-sample errors 1 and 4 weighted 1 and 3 -> (1 + 12) / 4
+    eps = action_distill_loss(
+        torch.tensor([[[1.0]], [[2.0]]]), torch.zeros(2, 1, 1), torch.tensor([1.0, 3.0])
+    )
+    assert eps.item() == pytest.approx(13 / 4)
+    z = feature_distill_loss(
+        torch.tensor([[1.0, 0.0], [0.0, 0.0]]),
+        torch.tensor([[2.0, 0.0], [1.0, 0.0]]),
+        torch.tensor([1.0, 3.0]),
+    )
+    assert z.item() == pytest.approx((0.25 + 3 * 1.0) / 4)
+    with pytest.raises(ValueError, match="gain"):
+        gripper_change_weights(chunks, prev, -1.0)
+
+
 def test_losses_do_not_send_gradients_into_their_teacher_targets():
     s, t = torch.randn(2, 4, requires_grad=True), torch.randn(2, 4, requires_grad=True)
     (action_distill_loss(s, t) + feature_distill_loss(s, t)).backward()

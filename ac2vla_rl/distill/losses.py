@@ -33,6 +33,7 @@ __all__ = [
     "LossWeights",
     "action_distill_loss",
     "feature_distill_loss",
+    "gripper_change_weights",
     "layer_budget_loss",
     "reuse_gate_loss",
     "reuse_labels",
@@ -65,25 +66,66 @@ class LossWeights:
         return asdict(self)
 
 
-def action_distill_loss(eps_student: torch.Tensor, eps_teacher: torch.Tensor) -> torch.Tensor:
+def _weighted_mean(values: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    if weights is None:
+        return values.mean()
+    w = weights.detach().to(values.dtype).reshape(values.shape)
+    return (w * values).mean() / w.mean().clamp_min(1e-12)
+
+
+def action_distill_loss(
+    eps_student: torch.Tensor,
+    eps_teacher: torch.Tensor,
+    sample_weights: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Eq. loss_distill, first term: ``||eps_stu - eps_tea||^2``, the squared error of the two
     noise predictions on the same noisy chunk and timestep, averaged over the chunk's entries
-    and the samples (``[B, H+1, A]`` each)."""
-    return (eps_student - eps_teacher.detach()).pow(2).mean()
+    and the samples (``[B, H+1, A]`` each); with ``sample_weights`` ``[B]`` a weighted mean
+    over the samples (:func:`gripper_change_weights`)."""
+    err = (eps_student - eps_teacher.detach()).pow(2)
+    if sample_weights is None:
+        return err.mean()
+    return _weighted_mean(err.flatten(1).mean(-1), sample_weights)
 
 
-def feature_distill_loss(z_student: torch.Tensor, z_teacher: torch.Tensor) -> torch.Tensor:
+def feature_distill_loss(
+    z_student: torch.Tensor, z_teacher: torch.Tensor, sample_weights: torch.Tensor | None = None
+) -> torch.Tensor:
     """Eq. loss_distill, second term: ``D(z_stu, z_tea)``, the relative squared error
     ``||z_stu - z_tea||^2 / ||z_tea||^2`` per sample, averaged.
 
     Why this distance: the head reads ``z`` through a linear projection, so both direction and
     scale of ``z`` move the actions (a cosine distance would ignore the scale); dividing by the
     teacher's squared norm makes the term unitless, so its weight does not depend on the
-    backbone's width or on the final LayerNorm's gains.
+    backbone's width or on the final LayerNorm's gains. ``sample_weights`` ``[B]``: a
+    weighted mean over the samples.
     """
     z_teacher = z_teacher.detach()
     err = (z_student - z_teacher).pow(2).sum(-1)
-    return (err / z_teacher.pow(2).sum(-1).clamp_min(1e-12)).mean()
+    return _weighted_mean(err / z_teacher.pow(2).sum(-1).clamp_min(1e-12), sample_weights)
+
+
+def gripper_change_weights(
+    chunks: torch.Tensor, prev_action: torch.Tensor, gain: float, horizon: int = 4
+) -> torch.Tensor:
+    """Per-frame weights ``[B]`` of the distillation terms: ``1 + gain`` on the frames where the
+    teacher's chunk ``[B, H+1, A]`` turns the gripper (the sign of its last action entry in the
+    first ``horizon`` steps differs from the previous action's ``[B, A]``), 1 elsewhere. These
+    frames (grasp and release) are few and decide the episode.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.distill.losses import gripper_change_weights
+        >>> chunks = torch.tensor([[[0.0, 0.0, 1.0]] * 5, [[0.0, 0.0, -1.0]] * 5])
+        >>> gripper_change_weights(chunks, torch.tensor([[0.0, 0.0, -1.0]] * 2), 3.0).tolist()
+        [4.0, 1.0]
+    """
+    if gain < 0:
+        raise ValueError(f"gripper weight gain must be >= 0, got {gain}")
+    grip = torch.sign(chunks[:, :horizon, -1])
+    before = torch.sign(prev_action[:, -1:]).to(grip.dtype)
+    turns = (grip != before).any(-1)
+    return 1.0 + gain * turns.to(chunks.dtype)
 
 
 def token_budget_loss(token_scores: torch.Tensor, keep_ratio: float) -> torch.Tensor:

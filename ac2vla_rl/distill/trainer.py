@@ -58,6 +58,7 @@ from ac2vla_rl.distill.losses import (
     LossWeights,
     action_distill_loss,
     feature_distill_loss,
+    gripper_change_weights,
     layer_budget_loss,
     reuse_gate_loss,
     reuse_labels,
@@ -118,6 +119,13 @@ class DistillOptions:
         metadata={
             "help": "reuse is good when the cached z moves the teacher's chunk by less than "
             "this (mean absolute action difference)"
+        },
+    )
+    gripper_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "extra weight of the distillation terms on frames where the teacher's "
+            "chunk turns the gripper (0: off)"
         },
     )
     weights: LossWeights = field(default_factory=LossWeights, metadata={"help": "loss weights"})
@@ -328,9 +336,17 @@ def train_step(
     with torch.no_grad():
         eps_tea = head.net(x_t, t_flat, z_tea.repeat_interleave(n_draw, dim=0))
     eps_stu = head.net(x_t, t_flat, z_stu_rep)
+    w = None
+    if opts.gripper_weight > 0:
+        prev = frames["prev_action"].float()
+        w = gripper_change_weights(
+            chunks.reshape(2 * p, *chunks.shape[2:]), prev, opts.gripper_weight
+        )
     terms = {
-        "eps": action_distill_loss(eps_stu, eps_tea),
-        "z": feature_distill_loss(out.z, z_tea),
+        "eps": action_distill_loss(
+            eps_stu, eps_tea, None if w is None else w.repeat_interleave(n_draw)
+        ),
+        "z": feature_distill_loss(out.z, z_tea, w),
     }
     axes = routed.axes
     if out.token_scores is not None:
