@@ -3,7 +3,10 @@
 Prints three ratios (medians over interleaved repeats):
 
 1. wrapper overhead: per-step time of ``RobosuiteEnv.step`` against the raw robosuite env's
-   ``step`` on the same task, seed, render settings and actions (target: <= 2%);
+   ``step`` on the same task, seed, render settings and actions, and the wrapper's own work
+   (``RobosuiteEnv.step`` less the physics step inside it, timed in the same calls) as a share
+   of the raw step (target: <= 2%). The total ratio carries the noise of two ~20-40 ms
+   physics steps; the wrapper's own work is timed directly and varies far less;
 2. rendering: offscreen frames/s with the fast settings (no multisampling, no reflections)
    against robosuite's defaults, at the same image size (target: >= 3x);
 3. collection: frames/s of a ``MultiSyncCollector`` over two env processes against one
@@ -43,33 +46,51 @@ def wrapper_overhead(task: str, image_size: int, steps: int, repeats: int, seed:
     env = RobosuiteEnv(task, image_size=image_size)
     raw = env._env
     actions = torch.rand(steps, 7, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+    raw_step = raw.step
+    inner: list[float] = []
+
+    def timed_step(action):  # the physics step inside RobosuiteEnv.step, timed on its own
+        t0 = time.perf_counter()
+        out = raw_step(action)
+        inner.append(time.perf_counter() - t0)
+        return out
 
     # raw and wrapped steps alternate step by step on the one env (which goes first flips at
     # every pair), so drifts in machine load, which on a shared machine last seconds, hit both
-    raw_times, env_times = [], []
+    raw_times, env_times, own_times = [], [], []
     for r in range(repeats + 1):  # the first pass is a warm-up
         env.set_seed(seed + r)
         td = env.reset()
         raw_t, env_t = [], []
+        inner.clear()
         for i in range(0, steps, 2):
             for which in (0, 1) if (i // 2) % 2 == 0 else (1, 0):
                 a = actions[(i + which) % steps]
-                t0 = time.perf_counter()
                 if which == 0:
-                    raw.step(a.double().numpy())  # one env in the process: its context is current
+                    t0 = time.perf_counter()
+                    raw_step(a.double().numpy())  # one env in the process: its context is current
                 else:
+                    raw.step = timed_step
+                    t0 = time.perf_counter()
                     td = env.step(td.set(ACTION, a)).get("next")
                 (raw_t if which == 0 else env_t).append(time.perf_counter() - t0)
+                raw.step = raw_step
         if r:
             raw_times.append(statistics.fmean(raw_t))
             env_times.append(statistics.fmean(env_t))
+            # the wrapper's own work: the wrapped step less the physics step inside it
+            own_times.append(statistics.fmean(e - p for e, p in zip(env_t, inner, strict=True)))
     ratio = _median_ratio(env_times, raw_times)
+    own = statistics.median(o / r for o, r in zip(own_times, raw_times, strict=True))
     print(
         f"[step] {task} {image_size}px, {steps} steps x {repeats} repeats, one robosuite instance, "
         f"raw and wrapped steps alternating: raw robosuite "
         f"{statistics.median(raw_times) * 1e3:.2f} ms/step, "
         f"RobosuiteEnv {statistics.median(env_times) * 1e3:.2f} ms/step, "
-        f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%; target <= +2%)"
+        f"ratio {ratio:.3f} (overhead {100 * (ratio - 1):+.1f}%); the wrapper's own work "
+        f"(RobosuiteEnv.step less the physics step inside it) "
+        f"{statistics.median(own_times) * 1e3:.3f} ms/step = {100 * own:.2f}% of the raw step "
+        f"(target <= 2%)"
     )
     env.close()
 

@@ -114,6 +114,37 @@ def test_two_envs_in_one_process_render_their_own_scenes():
         b.close()
 
 
+def test_steps_of_two_envs_in_turn_render_their_own_scenes_and_track_the_current_context():
+    # the step makes the env's GL context current only when another one is current: stepping
+    # two envs in turn must give env a the images it gives alone
+    from ac2vla_rl.envs.rendering import gl_context_is_current
+
+    actions = [torch.full((7,), 0.5 * (-1) ** i) for i in range(3)]
+    a = RobosuiteEnv("Lift", image_size=32)
+    b = RobosuiteEnv("Stack", image_size=32)
+    try:
+        a.set_seed(0)
+        td = a.reset()
+        alone = []
+        for act in actions:
+            td = a.step(td.set("action", act))["next"]
+            alone.append(td["pixels"])
+        a.set_seed(0)
+        td_a = a.reset()
+        td_b = b.reset()
+        assert gl_context_is_current(b._render_ctx.gl_ctx)
+        assert not gl_context_is_current(a._render_ctx.gl_ctx)
+        for act, expected in zip(actions, alone, strict=True):
+            td_a = a.step(td_a.set("action", act))["next"]
+            assert gl_context_is_current(a._render_ctx.gl_ctx)
+            assert torch.equal(td_a["pixels"], expected)
+            td_b = b.step(td_b.set("action", act))["next"]
+            assert gl_context_is_current(b._render_ctx.gl_ctx)
+    finally:
+        a.close()
+        b.close()
+
+
 def test_pixels_false_renders_nothing(lift_blind):
     td = lift_blind.reset()
     assert "pixels" not in td.keys()

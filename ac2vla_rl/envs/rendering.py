@@ -64,15 +64,43 @@ def apply_fast_render(sim, *, multisampling: bool = False, reflections: bool = F
 def gl_context_is_current(gl_ctx) -> bool:
     """True when robosuite's GL context object ``gl_ctx`` is the thread's current one.
 
-    Known for EGL (``eglGetCurrentContext``); for other backends it answers False, so the
-    caller makes the context current every time (always correct, a few microseconds more).
+    Known for EGL (``eglGetCurrentContext``, called through ``ctypes`` on the library PyOpenGL
+    loaded: PyOpenGL's checked wrapper costs tens of microseconds when the caches are cold, as
+    they are after a physics step); for other backends it answers False, so the caller makes
+    the context current every time (always correct, a few microseconds more).
     """
     context = getattr(gl_ctx, "_context", None)
-    if context is None or os.environ.get("MUJOCO_GL", "egl") != "egl":
+    if context is None:
         return False
-    try:
-        from OpenGL import EGL
-    except ImportError:  # pragma: no cover - EGL is what rendering here runs on
+    get_current = _egl_get_current_context()
+    if get_current is None:
         return False
-    current = EGL.eglGetCurrentContext()
-    return bool(current) and current.address == context.address
+    current = get_current()
+    return bool(current) and current == context.address
+
+
+def _egl_get_current_context():
+    """``eglGetCurrentContext`` as a ``ctypes`` function returning the context's address (None
+    for a back end other than EGL, or when the library is not there); looked up once."""
+    global _EGL_GET_CURRENT
+    if _EGL_GET_CURRENT is False:
+        _EGL_GET_CURRENT = None
+        if os.environ.get("MUJOCO_GL", "egl") == "egl":
+            try:
+                import ctypes
+
+                from OpenGL import (
+                    EGL,  # noqa: F401  (loads the platform's libEGL)
+                    platform,
+                )
+
+                # a CDLL of its own, so that PyOpenGL's function objects stay untouched
+                fn = ctypes.CDLL(platform.PLATFORM.EGL._name).eglGetCurrentContext
+                fn.restype, fn.argtypes = ctypes.c_void_p, []
+                _EGL_GET_CURRENT = fn
+            except (ImportError, AttributeError):  # pragma: no cover - EGL is what runs here
+                pass
+    return _EGL_GET_CURRENT
+
+
+_EGL_GET_CURRENT = False  # looked up on first use

@@ -23,6 +23,7 @@ from torchrl.envs.common import _EnvPostInit, _EnvWrapper
 
 from ac2vla_rl.envs.rendering import (
     EGL_HELP,
+    _egl_get_current_context,
     apply_fast_render,
     ensure_gl_backend,
     gl_context_is_current,
@@ -171,6 +172,7 @@ class RobosuiteWrapper(_EnvWrapper):
     def _build_env(self, env, **kwargs):
         _quiet_robosuite()
         self.task = self._resolve_task(env, self._task_arg)
+        self._task_id = np.array([self.task.task_id], dtype=np.int64)
         if self.camera is None:
             self.camera = self.task.camera
         self.horizon = int(self._horizon_arg if self._horizon_arg is not None else env.horizon)
@@ -205,6 +207,12 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _make_specs(self, env) -> None:
         self._render_ctx = env.sim._render_context_offscreen if self.pixels else None
+        # this env's EGL context address, compared with the current one before each step
+        # (None when not on EGL: then gl_context_is_current decides)
+        self._gl_address = None
+        if self._render_ctx is not None and _egl_get_current_context() is not None:
+            context = getattr(self._render_ctx.gl_ctx, "_context", None)
+            self._gl_address = None if context is None else context.address
         self._make_gl_current()
         with _numpy_global_seed(0):  # leave numpy's global RNG as the user had it
             obs = env.reset()
@@ -255,19 +263,31 @@ class RobosuiteWrapper(_EnvWrapper):
         # robosuite renders with OpenGL's bottom-left origin: flip rows, then HWC -> CHW.
         return torch.from_numpy(np.ascontiguousarray(image[::-1].transpose(2, 0, 1)))
 
-    def _read_obs(self, obs: dict[str, Any]) -> TensorDict:
+    def _read_obs(
+        self,
+        obs: dict[str, Any],
+        success: bool | None = None,
+        extra: dict[str, torch.Tensor] | None = None,
+    ) -> TensorDict:
+        # Few torch calls, each on a NumPy array: after a physics step the caches are cold and
+        # every torch call costs tens of microseconds (the wrapper's own work per step is
+        # measured by benchmarks/env_overhead.py).
+        if success is None:
+            success = bool(self._env._check_success())
         out = {
             "proprio": torch.from_numpy(
-                np.concatenate([obs[k] for k in PROPRIO_KEYS]).astype(np.float32)
+                np.concatenate([obs[k] for k in PROPRIO_KEYS], dtype=np.float32)
             ),
             "object_state": torch.from_numpy(obs["object-state"].astype(np.float32)),
-            "task_id": torch.tensor([self.task.task_id], dtype=torch.int64),
-            "success": torch.tensor([bool(self._env._check_success())]),
+            "task_id": torch.from_numpy(self._task_id.copy()),
+            "success": torch.from_numpy(np.array([success])),
         }
         if self.pixels:
             out["pixels"] = self._read_image(obs[f"{self.camera}_image"])
             if self.wrist_camera:
                 out["pixels_wrist"] = self._read_image(obs[f"{WRIST_CAMERA}_image"])
+        if extra:
+            out.update(extra)
         return TensorDict(out, batch_size=(), device=self.device)
 
     # -- reset and step -------------------------------------------------------------------
@@ -277,7 +297,13 @@ class RobosuiteWrapper(_EnvWrapper):
         # garbled. So make ours current, but only when another one is (asking EGL which one
         # is current is cheaper than switching at every step).
         ctx = self._render_ctx
-        if ctx is not None and not gl_context_is_current(ctx.gl_ctx):
+        if ctx is None:
+            return
+        if self._gl_address is None:
+            if not gl_context_is_current(ctx.gl_ctx):
+                ctx.gl_ctx.make_current()
+            return
+        if _egl_get_current_context()() != self._gl_address:
             ctx.gl_ctx.make_current()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -294,34 +320,45 @@ class RobosuiteWrapper(_EnvWrapper):
         return out
 
     def _check_action(self, action: torch.Tensor) -> np.ndarray:
-        if action.shape != self._action_shape:
+        array = action.numpy(force=True) if isinstance(action, torch.Tensor) else None
+        if array is None or array.shape != self._action_shape:
+            shape = getattr(action, "shape", None)
             raise ValueError(
-                f"action has shape {tuple(action.shape)}; expected {tuple(self._action_shape)} "
-                f"(OSC_POSE position and rotation deltas plus gripper, in [-1, 1])"
+                f"action has shape {None if shape is None else tuple(shape)}; expected "
+                f"{tuple(self._action_shape)} (OSC_POSE position and rotation deltas plus "
+                f"gripper, in [-1, 1])"
             )
-        if not action.dtype.is_floating_point:
+        if array.dtype.kind != "f":
             raise ValueError(
                 f"action has dtype {action.dtype}; expected a floating-point dtype (torch.float32)"
             )
-        array = action.detach().cpu().numpy().astype(np.float64)
         if not np.isfinite(array).all():
             raise ValueError(f"action contains NaN or inf: {array.tolist()}")
-        return array
+        return array.astype(np.float64)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get("action"))
         self._make_gl_current()
         obs, reward, _, _ = self._env.step(action)
         self._elapsed += 1
-        out = self._read_obs(obs)
-        success = bool(out["success"])
+        success = bool(self._env._check_success())
         terminated = success and self.terminate_on_success
         truncated = (not terminated) and self._elapsed >= self.horizon
-        out["reward"] = torch.tensor([reward], dtype=torch.float32)
-        out["terminated"] = torch.tensor([terminated])
-        out["truncated"] = torch.tensor([truncated])
-        out["done"] = torch.tensor([terminated or truncated])
-        return out
+        extra = {
+            "reward": torch.from_numpy(np.array([reward], dtype=np.float32)),
+            "terminated": torch.from_numpy(np.array([terminated])),
+            "truncated": torch.from_numpy(np.array([truncated])),
+            "done": torch.from_numpy(np.array([terminated or truncated])),
+        }
+        return self._read_obs(obs, success, extra)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # TorchRL's version reshapes the reward and fills in missing done entries, looking up
+        # specs at every step; :meth:`_step` already writes the reward and all three done
+        # entries in their specs' shapes, so only the optional type checks are left.
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
 
 class _RobosuiteEnvMeta(_EnvPostInit):
