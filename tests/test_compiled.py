@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from ac2vla_rl.keys import ACTION_CHUNK, CACHE, CACHE_HIT, LAYER_MASK, TOKEN_MASK
 from ac2vla_rl.models import DenseVLA, VLAConfig
 from ac2vla_rl.models.compiled import BATCH_BUCKETS, CompiledVLA, batch_bucket, pad_batch
+from ac2vla_rl.models.routed import FUSED_LAYER_SETS
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 CFG = VLAConfig(
@@ -177,12 +178,20 @@ def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch()
     assert len(misses - {0}) >= 3  # the sub-batch of misses did change
     graphs = policy.vla.compiled.graphs
     # front and head: the batch of 4. Blocks: the sub-batch buckets 1, 2 and 4, times the
-    # sequences (one per task's instruction length, and the padded one of a mixed sub-batch)
+    # sequences (one per task's instruction length, and the padded one of a mixed sub-batch).
+    # The fused backbone (lines 12-16 as one graph): the same, per set of executed layers, for
+    # at most FUSED_LAYER_SETS sets
     buckets = {b for b in BATCH_BUCKETS if b <= 4}
     sequences = 2 + 1
-    assert {g[0] for g in graphs} == {"front", "block", "ddim"}
+    fused = [g for g in graphs if isinstance(g[0], tuple) and g[0][0] == "fused"]
+    fused_sets = {g[0][1] for g in fused}
+    assert fused and 1 <= len(fused_sets) <= FUSED_LAYER_SETS  # the fused path ran
+    n_layers = policy.vla.config.n_layers
+    assert all(len(layers) == n_layers - 1 for layers in fused_sets)  # one layer skipped
+    assert {g[0] for g in graphs if g not in fused} == {"front", "block", "ddim"}
     assert len([g for g in graphs if g[0] == "block"]) <= len(buckets) * sequences
-    assert policy.vla.compiled.num_graphs <= 2 + len(buckets) * sequences
+    assert len(fused) <= FUSED_LAYER_SETS * len(buckets) * sequences
+    assert policy.vla.compiled.num_graphs <= 2 + (1 + FUSED_LAYER_SETS) * len(buckets) * sequences
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= policy.vla.compiled.num_graphs
 
 

@@ -225,6 +225,12 @@ def cell_sizes(mask: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"cell_sizes needs a square patch grid; got {n} patches")
     if bool((~mask.any(-1)).any()):
         raise ValueError("every row of the keep mask must keep at least one patch")
+    return _cell_sizes(mask, grid)
+
+
+def _cell_sizes(mask: torch.Tensor, grid: int) -> torch.Tensor:
+    """:func:`cell_sizes` without its checks (no host synchronisation: compiled code calls it)."""
+    b, n = mask.shape
     d = _grid_distances(grid, mask.device)  # [N (patch), N (kept candidate)]
     d = d[None].masked_fill(~mask[:, None, :], float("inf"))  # [B, N, N]
     owner = d.argmin(-1)  # [B, N]: the kept patch each patch belongs to

@@ -90,6 +90,9 @@ class GateSource:
 
     #: the gates come from the learned router (``RoutedVLA.router``)
     uses_router = False
+    #: the masks are TopKMask on the token scores and BinGate on the layer probabilities, so a
+    #: compiled step may run lines 12-16 as one graph (``RoutedVLA._fused_backbone``)
+    fusable = False
 
     def key_norm(self, delta_norm: torch.Tensor) -> torch.Tensor:
         """The ``||Delta a||`` ``[B, 1]`` in the cache key (the action context by default)."""
@@ -152,6 +155,7 @@ class RouterGates(GateSource):
     ``BinGate`` on its layer probabilities."""
 
     uses_router = True
+    fusable = True
 
     def gates(self, routed, V, E, text_mask, *, prev_action, step_count, delta_norm, lookup, cache):
         rc = routed.router_config

@@ -58,6 +58,7 @@ from ac2vla_rl.models.cache import (
     vision_pool_stats,
 )
 from ac2vla_rl.models.compaction import (
+    _cell_sizes,
     cell_key_bias,
     cell_sizes,
     compact,
@@ -67,6 +68,7 @@ from ac2vla_rl.models.compaction import (
     soft_token_scale,
 )
 from ac2vla_rl.models.flops import (
+    gated_backbone_flops,
     hash_flops,
     head_flops,
     other_flops,
@@ -81,6 +83,10 @@ from ac2vla_rl.models.stage_timer import StageTimer
 from ac2vla_rl.models.vla import DenseVLA
 
 __all__ = ["CacheLookup", "RoutedStep", "RoutedVLA"]
+
+#: how many distinct sets of executed layers a compiled routed step fuses into one graph each
+#: (per sub-batch bucket and sequence); steps with other sets call the shared per-block graphs
+FUSED_LAYER_SETS = 4
 
 
 class CacheLookup(NamedTuple):
@@ -530,7 +536,41 @@ class RoutedVLA(nn.Module):
         layer_mask = torch.ones(b, L, dtype=torch.bool, device=dev)
         z = torch.zeros(b, cfg.d_model, device=dev, dtype=V.dtype)
         miss = (~hit).nonzero().reshape(-1)
-        if miss.numel():
+        fused = fast is not None and self._fusable(token_scores)
+        if miss.numel() and fused:  # lines 12-16 as one compiled graph (see _fused_backbone)
+            m = miss.numel()
+            lmask = None
+            if "layers" in axes:
+                probs = gates.layer_probs
+                lmask = source.layer_mask(self, None if probs is None else probs[miss], m)
+            if timer is not None:
+                timer.lap("masks")
+                timer.lap("compaction")  # TopKMask and Compact run inside the fused graph
+            out = self._fused_backbone(
+                fast,
+                V[miss],
+                E[miss],
+                None if text_mask is None else text_mask[miss],
+                proprio[miss],
+                token_scores[miss],
+                lmask,
+            )
+            if out is None:
+                fused = False
+            else:
+                z_m, tmask, flops_m = out
+                if m == b:
+                    z, token_mask = z_m.to(z.dtype), tmask
+                    flops += flops_m
+                    layer_mask = layer_mask if lmask is None else lmask
+                else:
+                    z[miss], token_mask[miss] = z_m.to(z.dtype), tmask
+                    flops[miss] += flops_m
+                    if lmask is not None:
+                        layer_mask[miss] = lmask
+                if timer is not None:
+                    timer.lap("gated blocks")
+        if miss.numel() and not fused:
             tmask = lmask = None
             if "tokens" in axes:
                 tmask = source.token_mask(
@@ -598,6 +638,70 @@ class RoutedVLA(nn.Module):
         if timer is not None:
             timer.lap("output")
         return out
+
+    def _fusable(self, token_scores: torch.Tensor | None) -> bool:
+        """Whether a compiled step may run lines 12-16 as one graph: the router's ``TopKMask``
+        tokens (no late pruning) and its ``BinGate`` layers."""
+        return (
+            token_scores is not None
+            and getattr(self.source, "fusable", False)
+            and self.routing.prune_after == 0
+        )
+
+    def _fused_backbone(
+        self,
+        fast,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        text_mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        token_scores: torch.Tensor,
+        layer_mask: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """Lines 12-16 for the samples that run the backbone, through one compiled graph per
+        sub-batch bucket, kept count, instruction length and set of executed layers
+        (:func:`_fused_z`). Returns ``z``, the keep mask and the backbone FLOPs, or None when the
+        samples execute different layer sets, or a set beyond the first
+        :data:`FUSED_LAYER_SETS` this model fused (then the per-block path runs them)."""
+        L = self.config.n_layers
+        if layer_mask is None:
+            layers = tuple(range(L))
+        else:
+            if layer_mask.shape[0] > 1 and not bool((layer_mask == layer_mask[:1]).all()):
+                return None
+            layers = tuple(layer_mask[0].nonzero().reshape(-1).tolist())
+        seen = self.__dict__.setdefault("_fused_layer_sets", set())
+        if layers not in seen:
+            if len(seen) >= FUSED_LAYER_SETS:  # bound the graphs: other sets run per block
+                return None
+            seen.add(layers)
+        # the positions after the patches: text slot n at 1 + N_v + n, then proprio and
+        # cognition; the text slots no sample uses are dropped with their positions, as
+        # assemble does
+        n_v, n_text = V.shape[1], E.shape[1]
+        tail = torch.arange(n_text + 2, device=V.device) + 1 + n_v
+        if text_mask is not None:
+            used = text_mask.any(0)
+            if not bool(used.all()):
+                E, text_mask = E[:, used], text_mask[:, used]
+                tail = torch.cat((tail[:n_text][used], tail[n_text:]))
+            if bool(text_mask.all()):
+                text_mask = None
+        tail = tail.expand(V.shape[0], -1)
+        z, mask, n_tok = fast.call(
+            ("fused", layers),
+            _fused_z,
+            V.shape[0],
+            self,
+            V,
+            E,
+            text_mask,
+            proprio,
+            token_scores,
+            tail,
+            layers,
+        )
+        return z, mask, gated_backbone_flops(self.config, n_tok, len(layers))
 
     def gates(
         self,
@@ -675,3 +779,48 @@ def _front(
         look = routed.lookup(V, routed.source.key_norm(delta_norm), cache)
     gates = routed.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
     return V, E, text_mask, look, gates
+
+
+def _fused_z(
+    routed: RoutedVLA,
+    V: torch.Tensor,
+    E: torch.Tensor,
+    text_mask: torch.Tensor | None,
+    proprio: torch.Tensor,
+    token_scores: torch.Tensor,
+    tail_positions: torch.Tensor,
+    layers: tuple[int, ...],
+):
+    """Lines 12-16 of a step as one function, free of host synchronisation (what the compiled
+    path runs as one graph): ``TopKMask`` on the token scores, ``Compact`` (the kept tokens in
+    their original order), ``RoPEAlign``, the proportional-attention bias (``cells``), the
+    executed ``layers`` only (a skipped layer is not computed) and the final norm. The same
+    computation as :meth:`RoutedVLA.backbone_z` on :func:`topk_mask`'s mask; ``text_mask`` has
+    no slot that every sample pads (``assemble``'s trimming, done by the caller), or is None;
+    ``tail_positions`` ``[B, n_text + 2]`` are the RoPE positions of the text, proprio and
+    cognition tokens (eq. rope_text, with the trimmed slots' positions removed). Returns ``z``, the keep mask ``[B, N_v]`` and the tokens in the sequence ``[B]``."""
+    t, cfg = routed.teacher, routed.config
+    b, n_v, d = V.shape
+    k = keep_count(n_v, routed.routing.keep_ratio)
+    index = token_scores.topk(k, dim=-1).indices.sort(dim=-1).values  # pi, in original order
+    mask = torch.zeros(b, n_v, dtype=torch.bool, device=V.device).scatter_(-1, index, True)
+    kept = V.gather(1, index[..., None].expand(b, k, d))
+    positions = torch.cat((index + 1, tail_positions), dim=1)  # eqs. rope_patch, rope_text
+    tokens = torch.cat((kept, E, t.embed_proprio(proprio), t.cognition.expand(b, 1, d)), dim=1)
+    kpm = None
+    if text_mask is not None:
+        ones = text_mask.new_ones(b, k)
+        kpm = torch.cat((ones, text_mask, text_mask.new_ones(b, 2)), dim=1)
+    attn_mask = kpm
+    if routed.routing.token_weighting == "cells":
+        sizes = _cell_sizes(mask, cfg.grid).gather(1, index).to(tokens.dtype)
+        bias = torch.cat((cell_key_bias(sizes), tokens.new_zeros(b, tokens.shape[1] - k)), dim=1)
+        attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
+    angles = t.backbone.rope(positions, tokens.dtype)
+    h = tokens
+    blocks = t.backbone.blocks
+    for layer in layers:
+        h = blocks[layer](h, angles, attn_mask)
+    z = t.backbone.ln_f(h[:, -1])
+    n_tok = torch.full((b,), tokens.shape[1], device=V.device) if kpm is None else kpm.sum(-1)
+    return z, mask, n_tok
