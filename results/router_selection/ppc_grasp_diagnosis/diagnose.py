@@ -2,7 +2,7 @@
 """Grasp-failure diagnosis of the routed policy on PickPlaceCan (a one-off experiment script, kept
 with its logs; not part of the library).
 
-    cd /work/main && TASK=PickPlaceCan python results/router_selection/ppc_grasp_diagnosis/diagnose.py \
+    TASK=PickPlaceCan python results/router_selection/ppc_grasp_diagnosis/diagnose.py \
         routed 40000 40010 '{"keep_ratio": 0.9}'
 
 Arguments: ``dense`` or a routed mode, the first and one-past-last seed, then JSON overrides of the

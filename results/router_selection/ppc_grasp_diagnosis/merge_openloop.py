@@ -4,7 +4,7 @@ experiment script; output in merge_openloop.txt). Run from the repository root."
 
 import sys, torch, math, time
 
-sys.path.insert(0, "/work/main/benchmarks")
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[3] / "benchmarks"))
 from routed_cost import record
 import ac2vla_rl
 from ac2vla_rl.policy import RoutedVLAPolicy
