@@ -11,8 +11,11 @@ median would hide them whenever fewer than half the steps hit), with p90 beside 
    round's mean step time; p90 is over every timed step.
 2. **Closed loop** (``--closed-loop N``): the routed policy drives the env for ``N`` steps; at
    every step the dense policy is timed on the same observation, and the order of the two
-   alternates per step. Eager and compiled pairs run one after the other.
-
+   alternates per step. Eager and compiled pairs run one after the other. An untimed closed-loop
+   pass on seed + 1 comes first (``--closed-loop-warmup``, 200 steps), and a timed step at which
+   either policy still built a compiled graph is left out of both means and reported apart: one
+   compile of a new routed graph (0.4-0.8 s) inside 190 timed steps would add 2-4 ms to the
+   routed mean, more than the step itself saves.
 Routed means the fixed budgets of the issue: an untrained router (``--router none``) forced to
 keep ratio 0.4, ``--layers-skipped`` (2) of 6 layers skipped and tau_cache 0.2 (an untrained
 router's p_cache is 0.5, so it requests reuse at every step). ``--router default`` times the
@@ -116,36 +119,56 @@ def stage_table(policy, frames, device: str, passes: int) -> dict[str, float]:
     return out
 
 
-def closed_loop(args, dense, routed) -> dict[str, float]:
-    """The routed policy drives the env; the dense one is timed on the same observations, the
-    order alternating per step."""
+def _graphs(policy) -> int:
+    """Compiled graphs the policy's network has built so far (0 when eager)."""
+    compiled = policy.vla.compiled
+    return 0 if compiled is None else compiled.num_graphs
+
+
+def closed_loop(args, dense, routed, seed: int, steps: int) -> dict[str, float]:
+    """The routed policy drives the env for ``steps`` steps from ``seed``; the dense one is timed
+    on the same observations, the order alternating per step.
+
+    A step at which either policy built a new compiled graph is left out of both policies' means
+    (its compile is warm-up, not a step's cost): how many there were, and their time, are
+    reported beside the means. :func:`main` runs one untimed closed-loop pass on another seed
+    first, so in the timed pass only states that pass did not visit can still build a graph.
+    """
     from ac2vla_rl.eval import make_eval_env
 
     env = make_eval_env(args.task)
     env.append_transform(routed.cache_transform())
-    env.set_seed(args.seed)
+    env.set_seed(seed)
     td = env.reset()
     dense_t, routed_t, hits, flops_d, flops_r = [], [], [], [], []
-    for step in range(args.closed_loop):
+    compiling, compile_s = 0, 0.0
+    for step in range(steps):
         obs = td.select(*KEEP, CACHE).clone()
         pair = [("d", dense), ("r", routed)]
         if step % 2:
             pair.reverse()
+        built, dts = False, {}
         for name, pol in pair:
             x = obs.clone()
+            graphs = _graphs(pol)
             sync(args.device)
             t0 = time.perf_counter()
             out = pol(x)
             sync(args.device)
-            dt = time.perf_counter() - t0
+            dts[name] = time.perf_counter() - t0
+            built |= _graphs(pol) != graphs
             if name == "d":
-                dense_t.append(dt)
                 flops_d.append(float(out[FLOPS]))
             else:
-                routed_t.append(dt)
-                flops_r.append(float(out[FLOPS]))
                 hits.append(float(out[CACHE_HIT]))
+                flops_r.append(float(out[FLOPS]))
                 act = out
+        if built:
+            compiling += 1
+            compile_s += dts["d"] + dts["r"]
+        else:
+            dense_t.append(dts["d"])
+            routed_t.append(dts["r"])
         td.update(act.select("action", ("next", CACHE)))
         td = env.step(td)
         nxt = td.get("next").clone()
@@ -153,15 +176,16 @@ def closed_loop(args, dense, routed) -> dict[str, float]:
             nxt = env.reset()
         td = nxt
     env.close()
-    warm = min(10, len(dense_t) // 4)  # the first steps build graphs
-    d_ms = statistics.fmean(dense_t[warm:]) * 1e3
-    r_ms = statistics.fmean(routed_t[warm:]) * 1e3
+    d_ms = statistics.fmean(dense_t) * 1e3
+    r_ms = statistics.fmean(routed_t) * 1e3
     return {
-        "steps": len(dense_t) - warm,
+        "steps": len(dense_t),
+        "compile_steps": compiling,
+        "compile_steps_s": compile_s,
         "dense_ms": d_ms,
         "routed_ms": r_ms,
-        "dense_p90_ms": p90(dense_t[warm:]) * 1e3,
-        "routed_p90_ms": p90(routed_t[warm:]) * 1e3,
+        "dense_p90_ms": p90(dense_t) * 1e3,
+        "routed_p90_ms": p90(routed_t) * 1e3,
         "speedup": d_ms / r_ms,
         "flops_share": statistics.fmean(flops_r) / statistics.fmean(flops_d),
         "cache_hit_rate": statistics.fmean(hits),
@@ -182,6 +206,13 @@ def main() -> None:
     parser.add_argument("--no-eager", action="store_true", help="time the compiled path only")
     parser.add_argument(
         "--closed-loop", type=int, default=0, metavar="N", help="also N closed-loop steps"
+    )
+    parser.add_argument(
+        "--closed-loop-warmup",
+        type=int,
+        default=200,
+        metavar="N",
+        help="untimed closed-loop steps on seed + 1 before the timed ones (0: none)",
     )
     parser.add_argument("--stage-passes", type=int, default=3, help="passes for the stage table")
     parser.add_argument("--json", default=None, help="also write the results here")
@@ -297,13 +328,21 @@ def main() -> None:
         for tag in ("eager", "compiled"):
             if f"dense {tag}" not in pols:
                 continue
-            loop[tag] = closed_loop(args, pols[f"dense {tag}"], pols[f"routed {tag}"])
-            c = loop[tag]
+            d, r = pols[f"dense {tag}"], pols[f"routed {tag}"]
+            warm = args.closed_loop_warmup
+            if warm:  # untimed, on another seed: builds the graphs closed-loop states need
+                w = closed_loop(args, d, r, args.seed + 1, warm)
+                print(
+                    f"closed-loop warm-up {tag} (seed {args.seed + 1}, {warm} steps): "
+                    f"{w['compile_steps']} steps built graphs ({w['compile_steps_s']:.1f} s)"
+                )
+            loop[tag] = c = closed_loop(args, d, r, args.seed, args.closed_loop)
             print(
                 f"closed loop {tag}, {c['steps']} steps: dense {c['dense_ms']:.2f} ms, routed "
                 f"{c['routed_ms']:.2f} ms (p90 {c['dense_p90_ms']:.2f} / {c['routed_p90_ms']:.2f})"
                 f": {c['speedup']:.2f}x at a FLOPs share of {100 * c['flops_share']:.1f}%, "
-                f"{100 * c['cache_hit_rate']:.0f}% hits"
+                f"{100 * c['cache_hit_rate']:.0f}% hits; {c['compile_steps']} steps built a "
+                f"graph ({c['compile_steps_s']:.2f} s, left out of both means)"
             )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -234,10 +234,18 @@ class CompiledVLA:
         if compiled is None:
             compiled = self._extra[fn] = torch.compile(fn, **self._opts)
         size = batch_bucket(n, self.buckets)
-        padded = pytree.tree_map_only(torch.Tensor, lambda t: pad_batch(t, size), args)
-        leaves = [x for x in pytree.tree_leaves(padded) if isinstance(x, torch.Tensor)]
-        seen = self._note(stage, *leaves)
-        out = self._run(seen, compiled, *padded)
+        # one flatten serves the padding and the signature; at a full bucket (batch 1 is one)
+        # nothing is padded or cut, so the arguments and the result pass through untouched
+        leaves, spec = pytree.tree_flatten(args)
+        tensors = [x for x in leaves if isinstance(x, torch.Tensor)]
+        if size != n:
+            leaves = [pad_batch(x, size) if isinstance(x, torch.Tensor) else x for x in leaves]
+            args = pytree.tree_unflatten(leaves, spec)
+            tensors = [x for x in leaves if isinstance(x, torch.Tensor)]
+        seen = self._note(stage, *tensors)
+        out = self._run(seen, compiled, *args)
+        if size == n and not self.cudagraphs:
+            return out
         return pytree.tree_map_only(torch.Tensor, lambda t: self._out(t, n), out)
 
     @property
