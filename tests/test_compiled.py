@@ -177,7 +177,7 @@ def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch()
     misses = {int((~o[CACHE_HIT]).sum()) for o in outs}
     assert len(misses - {0}) >= 3  # the sub-batch of misses did change
     graphs = policy.vla.compiled.graphs
-    # front and head: the batch of 4. Blocks: the sub-batch buckets 1, 2 and 4, times the
+    # front, write-back and head: the batch of 4 (one graph each). Blocks: the sub-batch buckets 1, 2 and 4, times the
     # sequences (one per task's instruction length, and the padded one of a mixed sub-batch).
     # The fused backbone (lines 12-16 as one graph): the same, per set of executed layers, for
     # at most FUSED_LAYER_SETS sets
@@ -188,10 +188,11 @@ def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch()
     assert fused and 1 <= len(fused_sets) <= FUSED_LAYER_SETS  # the fused path ran
     n_layers = policy.vla.config.n_layers
     assert all(len(layers) == n_layers - 1 for layers in fused_sets)  # one layer skipped
-    assert {g[0] for g in graphs if g not in fused} == {"front", "block", "ddim"}
+    assert {g[0] for g in graphs if g not in fused} == {"front", "block", "write_back", "ddim"}
+    assert len([g for g in graphs if g[0] in ("front", "write_back", "ddim")]) == 3
     assert len([g for g in graphs if g[0] == "block"]) <= len(buckets) * sequences
     assert len(fused) <= FUSED_LAYER_SETS * len(buckets) * sequences
-    assert policy.vla.compiled.num_graphs <= 2 + (1 + FUSED_LAYER_SETS) * len(buckets) * sequences
+    assert policy.vla.compiled.num_graphs <= 3 + (1 + FUSED_LAYER_SETS) * len(buckets) * sequences
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= policy.vla.compiled.num_graphs
 
 

@@ -546,13 +546,14 @@ class RoutedVLA(nn.Module):
             if timer is not None:
                 timer.lap("masks")
                 timer.lap("compaction")  # TopKMask and Compact run inside the fused graph
+            sub = (lambda x: x) if m == b else (lambda x: x[miss])  # no copy when all miss
             out = self._fused_backbone(
                 fast,
-                V[miss],
-                E[miss],
-                None if text_mask is None else text_mask[miss],
-                proprio[miss],
-                token_scores[miss],
+                sub(V),
+                sub(E),
+                None if text_mask is None else sub(text_mask),
+                sub(proprio),
+                sub(token_scores),
                 lmask,
             )
             if out is None:
@@ -601,14 +602,21 @@ class RoutedVLA(nn.Module):
                     token_mask[miss] = tmask
                 if lmask is not None:
                     layer_mask[miss] = lmask
-        if bool(hit.any()):
+        if not miss.numel():  # every sample hit: no masked writes
+            z = look.z.to(z.dtype)
+            flops -= proprio_token_flops(cfg)  # the proprio token was not built
+            token_mask = torch.zeros_like(token_mask)
+            layer_mask = torch.zeros_like(layer_mask)
+        elif miss.numel() < b:
             z[hit] = look.z[hit].to(z.dtype)
-            flops[hit] -= proprio_token_flops(cfg)  # the proprio token was not built
+            flops[hit] -= proprio_token_flops(cfg)
             token_mask[hit] = False
             layer_mask[hit] = False
         # lines 17-18: write z where requested and missed (LRU)
         new_cache = None
-        if look is not None:
+        if look is not None and fast is not None:  # the same, as one compiled graph
+            new_cache = fast.call("write_back", _write_back, b, self, cache, look, z, request, hit)
+        elif look is not None:
             new_cache = self.write_back(cache, look, z, request, hit)
         if timer is not None:
             timer.lap("scatter")
@@ -779,6 +787,19 @@ def _front(
         look = routed.lookup(V, routed.source.key_norm(delta_norm), cache)
     gates = routed.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
     return V, E, text_mask, look, gates
+
+
+def _write_back(
+    routed: RoutedVLA,
+    cache: CacheState,
+    look: CacheLookup,
+    z: torch.Tensor,
+    request: torch.Tensor,
+    hit: torch.Tensor,
+) -> CacheState:
+    """:meth:`RoutedVLA.write_back` (lines 17-18) as a module-level function (what the compiled
+    path runs as one graph)."""
+    return routed.write_back(cache, look, z, request, hit)
 
 
 def _fused_z(
