@@ -166,6 +166,55 @@ def test_compiled_routed_policy_equals_eager_in_float64(options):
         assert any(bool(o[CACHE_HIT].any()) for o in outs_e)  # the check covered hits
 
 
+def test_a_compiled_routed_step_follows_options_changed_in_place_after_its_graphs_are_built():
+    # built graphs run with most dynamo guards skipped (CompiledVLA._run): an option changed in
+    # place on the same model must still give a new signature, and so the right graph
+    def make(compile, **options):
+        torch.manual_seed(1)
+        policy = RoutedVLAPolicy(teacher(), seed=0, compile=compile, mode="tokens", **options)
+        return policy.double()
+
+    fast = make(True, keep_ratio=0.4)
+    steps = frames(3, 1)
+    rollout(fast, steps)
+    rollout(fast, steps)  # the second pass runs the built graphs with guards skipped
+    n_v = fast.vla.config.n_vision
+    fast.model.routing.keep_ratio = 0.75
+    fast.model.routing.token_weighting = "cells"
+    eager = make(False, keep_ratio=0.75, token_weighting="cells")
+    fast.reset_noise(0)
+    for a, b in zip(rollout(eager, steps), rollout(fast, steps), strict=True):
+        assert int(b[TOKEN_MASK].sum()) == round(0.75 * n_v)
+        assert torch.equal(a[TOKEN_MASK], b[TOKEN_MASK])
+        assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9
+
+
+def test_compiled_stages_skip_guards_only_for_a_signature_seen_before(monkeypatch):
+    vla = teacher()
+    fast = vla.compile_inference()
+    stances = []
+    real = torch.compiler.set_stance
+
+    def spy(*args, **kwargs):
+        stances.append(kwargs.get("skip_guard_eval_unsafe", False))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch.compiler, "set_stance", spy)
+    z, noise = torch.randn(1, CFG.d_model).double(), torch.randn(1, 16, 7).double()
+    with torch.no_grad():
+        first = fast.ddim(z, noise, 4)
+        again = fast.ddim(z, noise, 4)  # seen: guards skipped
+        other = fast.ddim(z, noise, 3)  # another constant: a new signature, every guard
+        eager = vla.head.ddim(z, noise, 3)
+    assert stances == [True]
+    assert torch.equal(first, again)
+    assert (other - eager).abs().max() < 1e-6  # 3 DDIM steps, not the 4 of the first graph
+    fast.skip_guards = False
+    with torch.no_grad():
+        fast.ddim(z, noise, 4)
+    assert stances == [True]
+
+
 def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch():
     torch.manual_seed(1)
     policy = RoutedVLAPolicy(

@@ -118,6 +118,8 @@ class CompiledVLA:
         mode: the ``torch.compile`` mode (:data:`COMPILE_MODES`); None is ``"reduce-overhead"``
             (CUDA graphs) on CUDA and the default mode elsewhere.
         buckets: the batch sizes to build graphs for (:data:`BATCH_BUCKETS`).
+        skip_guards: once a call's exact signature has built a graph, run it with dynamo's
+            guards reduced to those that tell built graphs apart (:meth:`_run`).
 
     Attributes:
         graphs: the distinct ``(stage, signature)`` pairs called so far; with static shapes each
@@ -130,6 +132,7 @@ class CompiledVLA:
         *,
         mode: str | None = None,
         buckets: Sequence[int] = BATCH_BUCKETS,
+        skip_guards: bool = True,
     ):
         if mode not in COMPILE_MODES:
             raise ValueError(f"unknown compile mode {mode!r}; accepted: {COMPILE_MODES}")
@@ -143,6 +146,7 @@ class CompiledVLA:
         self.mode = mode
         self.cudagraphs = mode == "reduce-overhead" and self.device_type == "cuda"
         self.buckets = buckets
+        self.skip_guards = bool(skip_guards)
         self.graphs: set[tuple[Any, ...]] = set()
         dynamo = torch._dynamo.config
         limit = max(getattr(dynamo, "recompile_limit", 8), RECOMPILE_LIMIT)
@@ -171,23 +175,42 @@ class CompiledVLA:
         x = x[:n]
         return x.clone() if self.cudagraphs else x
 
-    def _note(self, stage: str, *tensors: torch.Tensor | None, extra: Any = None) -> bool:
-        """Record the call's signature; True when it was seen before (its graph is built)."""
+    def _note(
+        self, stage: Any, *tensors: torch.Tensor | None, extra: Any = None, state: Any = None
+    ) -> bool:
+        """Record the call's signature (the stage, each tensor's shape, strides and dtype,
+        ``extra``, the caller's ``state`` and the network's mode, dtype and device); True when
+        it was seen before, so that its graph is built."""
+        vla = self.vla
         sig = (
             stage,
-            tuple(None if t is None else (tuple(t.shape), t.dtype) for t in tensors),
+            tuple(
+                None if t is None else (tuple(t.shape), t.stride(), t.dtype, t.device)
+                for t in tensors
+            ),
             extra,
+            state,
+            (vla.training, vla.cognition.dtype, vla.cognition.device),
         )
         if sig in self.graphs:
             return True
         self.graphs.add(sig)
         return False
 
-    @staticmethod
-    def _run(seen: bool, fn, *args):
-        # ``seen`` is unused for now: dynamo evaluates every graph's guards on each call (tens of
-        # microseconds), which keeps a changed routing option or module from reusing a stale
-        # graph
+    def _run(self, seen: bool, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)``; once ``seen``, with dynamo's guards reduced to those that tell the
+        graphs already built apart (``skip_guard_eval_unsafe``, when ``skip_guards``).
+
+        Dynamo otherwise evaluates every guard of the graph on each call: at batch 1 that was
+        0.33 ms of a 1.7 ms DDIM call (the head's parameters and attributes). Skipping them is
+        safe here because a call only counts as ``seen`` when its exact signature
+        (:meth:`_note`) built a graph before: the same stage, input shapes, strides, dtypes,
+        constants, the caller's options (``state``: the routing options of a routed stage)
+        and the network's mode, dtype and device. Anything else runs with every guard, and
+        compiles when it must."""
+        if seen and self.skip_guards:
+            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
+                return fn(*args)
         return fn(*args)
 
     def vision(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -224,12 +247,16 @@ class CompiledVLA:
         seen = self._note("ddim", z, noise, extra=int(steps))
         return self._out(self._run(seen, self._ddim, self.vla.head, z, noise, int(steps)), n)
 
-    def call(self, stage: str, fn: Callable[..., Any], n: int, *args: Any) -> Any:
+    def call(
+        self, stage: Any, fn: Callable[..., Any], n: int, *args: Any, state: Any = None
+    ) -> Any:
         """``fn(*args)`` through its compiled graph (compiled once per ``fn``), every tensor in
         ``args`` (nested in tuples, lists and named tuples too) being batch-first with batch
         ``n``: they are padded to the bucket, and every tensor of the result is cut back to
         ``n`` rows. ``fn`` must be batch-independent (row ``b`` of the result depends on row
-        ``b`` of the inputs only) and free of data-dependent Python control flow."""
+        ``b`` of the inputs only) and free of data-dependent Python control flow. ``state``
+        (hashable) must hold every option ``fn`` reads from its non-tensor arguments: a call
+        with other options is another signature (:meth:`_note`)."""
         compiled = self._extra.get(fn)
         if compiled is None:
             compiled = self._extra[fn] = torch.compile(fn, **self._opts)
@@ -242,7 +269,7 @@ class CompiledVLA:
             leaves = [pad_batch(x, size) if isinstance(x, torch.Tensor) else x for x in leaves]
             args = pytree.tree_unflatten(leaves, spec)
             tensors = [x for x in leaves if isinstance(x, torch.Tensor)]
-        seen = self._note(stage, *tensors)
+        seen = self._note(stage, *tensors, state=state)
         out = self._run(seen, compiled, *args)
         if size == n and not self.cudagraphs:
             return out

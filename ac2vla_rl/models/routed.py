@@ -517,6 +517,7 @@ class RoutedVLA(nn.Module):
                 step_count,
                 delta_norm,
                 cache,
+                state=self._graph_state(),
             )
             if timer is not None:
                 timer.lap("vision")
@@ -615,7 +616,18 @@ class RoutedVLA(nn.Module):
         # lines 17-18: write z where requested and missed (LRU)
         new_cache = None
         if look is not None and fast is not None:  # the same, as one compiled graph
-            new_cache = fast.call("write_back", _write_back, b, self, cache, look, z, request, hit)
+            new_cache = fast.call(
+                "write_back",
+                _write_back,
+                b,
+                self,
+                cache,
+                look,
+                z,
+                request,
+                hit,
+                state=self._graph_state(),
+            )
         elif look is not None:
             new_cache = self.write_back(cache, look, z, request, hit)
         if timer is not None:
@@ -646,6 +658,24 @@ class RoutedVLA(nn.Module):
         if timer is not None:
             timer.lap("output")
         return out
+
+    def _graph_state(self) -> tuple:
+        """What the compiled routed stages read from the model besides tensors (the ``state``
+        of :meth:`CompiledVLA.call <ac2vla_rl.models.compiled.CompiledVLA.call>`): the routing
+        and router options, the axes, the mode and the hash calibration flag."""
+
+        def values(options) -> tuple:
+            return tuple(tuple(v) if isinstance(v, list) else v for v in vars(options).values())
+
+        return (
+            values(self.routing),
+            values(self.router_config),
+            self.axes,
+            self.training,
+            self.hash_calibrated,
+            type(self.router),
+            type(self.source),
+        )
 
     def _fusable(self, token_scores: torch.Tensor | None) -> bool:
         """Whether a compiled step may run lines 12-16 as one graph: the router's ``TopKMask``
@@ -708,6 +738,7 @@ class RoutedVLA(nn.Module):
             token_scores,
             tail,
             layers,
+            state=self._graph_state(),
         )
         return z, mask, gated_backbone_flops(self.config, n_tok, len(layers))
 
