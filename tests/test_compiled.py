@@ -215,6 +215,29 @@ def test_compiled_stages_skip_guards_only_for_a_signature_seen_before(monkeypatc
     assert stances == [True]
 
 
+def test_a_seen_stage_under_another_global_state_compiles_again_instead_of_failing():
+    vla = teacher()
+    fast = vla.compile_inference()
+    z, noise = torch.randn(1, CFG.d_model).double(), torch.randn(1, 16, 7).double()
+    threads = torch.get_num_threads()
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    with torch.no_grad():
+        first = fast.ddim(z, noise, 4)
+        fast.ddim(z, noise, 4)
+        try:
+            torch.set_num_threads(1 if threads > 1 else 2)  # in the signature: a new graph
+            fewer = fast.ddim(z, noise, 4)
+            torch.set_num_threads(threads)
+            # not in the signature: dynamo's global-state guard fails under the skipped
+            # guards, and the call falls back to every guard (and compiles)
+            torch.backends.cuda.matmul.allow_tf32 = not tf32
+            other = fast.ddim(z, noise, 4)
+        finally:
+            torch.set_num_threads(threads)
+            torch.backends.cuda.matmul.allow_tf32 = tf32
+    assert (fewer - first).abs().max() < 1e-9 and (other - first).abs().max() < 1e-9
+
+
 def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch():
     torch.manual_seed(1)
     policy = RoutedVLAPolicy(

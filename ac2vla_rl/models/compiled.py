@@ -84,6 +84,19 @@ def pad_batch(x: torch.Tensor | None, size: int) -> torch.Tensor | None:
     return torch.cat((x, x[:1].expand(size - x.shape[0], *x.shape[1:])), dim=0)
 
 
+def _global_state() -> tuple:
+    """The global state dynamo's ``GLOBAL_STATE`` guard checks that inference can change: the
+    thread count, the default dtype, autocast and deterministic algorithms (grad mode is off on
+    the compiled path)."""
+    return (
+        torch.get_num_threads(),
+        torch.get_default_dtype(),
+        torch.is_autocast_enabled("cpu"),
+        torch.is_autocast_enabled("cuda"),
+        torch.are_deterministic_algorithms_enabled(),
+    )
+
+
 # Module-level functions, so that every block (and every CompiledVLA) shares one code object and
 # dynamo's cache: a graph per input signature, not per module instance.
 def _vision(vision: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
@@ -191,6 +204,7 @@ class CompiledVLA:
             extra,
             state,
             (vla.training, vla.cognition.dtype, vla.cognition.device),
+            _global_state(),
         )
         if sig in self.graphs:
             return True
@@ -209,8 +223,12 @@ class CompiledVLA:
         and the network's mode, dtype and device. Anything else runs with every guard, and
         compiles when it must."""
         if seen and self.skip_guards:
-            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
-                return fn(*args)
+            try:
+                with torch.compiler.set_stance("default", skip_guard_eval_unsafe=True):
+                    return fn(*args)
+            except RuntimeError as err:  # a state the signature missed: every guard, then
+                if "skip_guard_eval_unsafe" not in str(err):  # compile (before any kernel ran)
+                    raise
         return fn(*args)
 
     def vision(self, pixels: torch.Tensor) -> torch.Tensor:
