@@ -6,9 +6,14 @@ success with its Wilson 95% interval, the paired difference in points (same seed
 share (mean routed FLOPs per step over mean dense FLOPs per step), cache hits, tokens kept and
 layers run per step, the mean policy step in ms and the speed-up (ratio of mean steps).
 
-Usage: python results/router_eval/summarize.py
+Usage: python results/router_eval/summarize.py [DIR] [--suffix SUFFIX]
+
+DIR defaults to this folder; ``--suffix _ensemble`` reads ``{task}_sighted_ensemble.json`` and
+``{task}_sighted_ensemble_ac2_routed.json`` (the runs of ``results/router_eval_ensemble/run.sh``).
+``summary.json`` is written into DIR.
 """
 
+import argparse
 import json
 from pathlib import Path
 
@@ -37,10 +42,15 @@ def pool(runs):
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dir", nargs="?", default=str(HERE))
+    parser.add_argument("--suffix", default="")
+    args = parser.parse_args()
+    here, sfx = Path(args.dir), args.suffix
     rows, summary = {}, {"tasks": {}}
     for task in TASKS:
-        dense = json.loads((HERE / f"{task}_sighted.json").read_text())
-        routed = json.loads((HERE / f"{task}_sighted_ac2_routed.json").read_text())
+        dense = json.loads((here / f"{task}_sighted{sfx}.json").read_text())
+        routed = json.loads((here / f"{task}_sighted{sfx}_ac2_routed.json").read_text())
         rows[task] = (dense, routed)
     rows["all"] = (pool([d for d, _ in rows.values()]), pool([r for _, r in rows.values()]))
     lines = [
@@ -75,7 +85,7 @@ def main():
             f"{100 * r['cache_hit_rate']:.0f}% | {r['tokens_kept']:.1f} | {r['layers_run']:.2f} | "
             f"{d['latency_ms']:.2f} / {r['latency_ms']:.2f} | {speed:.2f}x |"
         )
-    (HERE / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (here / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print("\n".join(lines))
 
 
