@@ -26,7 +26,6 @@ from ac2vla_rl.envs.rendering import (
     _egl_get_current_context,
     apply_fast_render,
     ensure_gl_backend,
-    gl_context_is_current,
 )
 from ac2vla_rl.envs.tasks import PLACEMENTS, TASKS, TaskSpec, get_task, task_names
 
@@ -208,7 +207,7 @@ class RobosuiteWrapper(_EnvWrapper):
     def _make_specs(self, env) -> None:
         self._render_ctx = env.sim._render_context_offscreen if self.pixels else None
         # this env's EGL context address, compared with the current one before each step
-        # (None when not on EGL: then gl_context_is_current decides)
+        # (None when not on EGL: then it is made current at every step)
         self._gl_address = None
         if self._render_ctx is not None and _egl_get_current_context() is not None:
             context = getattr(self._render_ctx.gl_ctx, "_context", None)
@@ -299,11 +298,8 @@ class RobosuiteWrapper(_EnvWrapper):
         ctx = self._render_ctx
         if ctx is None:
             return
-        if self._gl_address is None:
-            if not gl_context_is_current(ctx.gl_ctx):
-                ctx.gl_ctx.make_current()
-            return
-        if _egl_get_current_context()() != self._gl_address:
+        # without a known EGL address (another back end) the context is made current every time
+        if self._gl_address is None or _egl_get_current_context()() != self._gl_address:
             ctx.gl_ctx.make_current()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

@@ -150,6 +150,30 @@ def compact(tokens: torch.Tensor, mask: torch.Tensor, min_keep: int = 1) -> Comp
     return Compacted(kept, order, n, valid)
 
 
+def compact_topk(
+    tokens: torch.Tensor, scores: torch.Tensor, keep: float | int, min_keep: int = 1
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``TopKMask`` and ``Compact`` in one, without host synchronisation (what compiled code
+    runs): the :func:`keep_count` highest-scoring tokens of each row, in their original order.
+
+    The same as ``compact(tokens, topk_mask(scores, keep))``, whose checks and padding need
+    the counts on the host. Returns ``(kept [B, k, d], index pi [B, k], mask [B, N])``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.compaction import compact_topk
+        >>> kept, index, mask = compact_topk(torch.arange(4.0)[None, :, None],
+        ...                                  torch.tensor([[0.1, 0.9, 0.2, 0.8]]), 2)
+        >>> index.tolist(), kept[..., 0].tolist()
+        ([[1, 3]], [[1.0, 3.0]])
+    """
+    b, n, d = tokens.shape
+    k = keep_count(n, keep, min_keep)
+    index = scores.topk(k, dim=-1).indices.sort(dim=-1).values  # pi, in original order
+    mask = torch.zeros(b, n, dtype=torch.bool, device=tokens.device).scatter_(-1, index, True)
+    return tokens.gather(1, index[..., None].expand(b, k, d)), index, mask
+
+
 def compact_hidden(
     h: torch.Tensor, keep: torch.Tensor, angles: RopeAngles, kpm: torch.Tensor | None
 ) -> tuple[torch.Tensor, RopeAngles, torch.Tensor | None, torch.Tensor]:

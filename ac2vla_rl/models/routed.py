@@ -63,6 +63,7 @@ from ac2vla_rl.models.compaction import (
     cell_sizes,
     compact,
     compact_hidden,
+    compact_topk,
     keep_count,
     rope_align,
     soft_token_scale,
@@ -717,7 +718,12 @@ class RoutedVLA(nn.Module):
         # cognition; the text slots no sample uses are dropped with their positions, as
         # assemble does
         n_v, n_text = V.shape[1], E.shape[1]
-        tail = torch.arange(n_text + 2, device=V.device) + 1 + n_v
+        tails = self.__dict__.setdefault("_tail_positions", {})  # built once per shape
+        tail = tails.get((n_v, n_text, V.device))
+        if tail is None:
+            tail = tails[(n_v, n_text, V.device)] = (
+                torch.arange(n_text + 2, device=V.device) + 1 + n_v
+            )
         if text_mask is not None:
             used = text_mask.any(0)
             if not bool(used.all()):
@@ -853,10 +859,8 @@ def _fused_z(
     cognition tokens (eq. rope_text, with the trimmed slots' positions removed). Returns ``z``, the keep mask ``[B, N_v]`` and the tokens in the sequence ``[B]``."""
     t, cfg = routed.teacher, routed.config
     b, n_v, d = V.shape
-    k = keep_count(n_v, routed.routing.keep_ratio)
-    index = token_scores.topk(k, dim=-1).indices.sort(dim=-1).values  # pi, in original order
-    mask = torch.zeros(b, n_v, dtype=torch.bool, device=V.device).scatter_(-1, index, True)
-    kept = V.gather(1, index[..., None].expand(b, k, d))
+    kept, index, mask = compact_topk(V, token_scores, routed.routing.keep_ratio)
+    k = index.shape[1]
     positions = torch.cat((index + 1, tail_positions), dim=1)  # eqs. rope_patch, rope_text
     tokens = torch.cat((kept, E, t.embed_proprio(proprio), t.cognition.expand(b, 1, d)), dim=1)
     kpm = None
