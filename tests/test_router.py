@@ -437,6 +437,45 @@ def test_cache_max_age_bounds_how_long_a_cached_feature_is_reused(max_age):
         assert int(out["next", "cache", "valid"].sum()) == 1
 
 
+def test_reuse_shift_advances_a_hit_chunk_by_the_steps_since_its_feature_was_computed():
+    # the same observation at every step, age limit 3: miss, then hits of lag 1, 2, 3, then a miss
+    from ac2vla_rl.models.action_head import shift_chunk
+
+    kw = dict(mode="cache", tau_cache=0.0, seed=0, cache_max_age=3)
+    plain = RoutedVLAPolicy(tiny_teacher(), **kw)
+    shifted = RoutedVLAPolicy(tiny_teacher(), reuse_shift=True, **kw)
+    tds = [obs(1), obs(1)]
+    for td in tds:
+        for name, value in zip(CACHE, CacheState.empty(1, 4, 32), strict=True):
+            td["cache", name] = value
+    lags = [0, 1, 2, 3, 0, 1]
+    for lag in lags:
+        a, b = plain(tds[0].clone()), shifted(tds[1].clone())
+        assert bool(b["route", "cache_hit"].item()) == (lag > 0)
+        want = shift_chunk(a["action_chunk"], torch.tensor([lag]))
+        assert torch.equal(b["action_chunk"], want)
+        assert torch.equal(b["action"], want[:, 0].clamp(-1, 1))
+        for td, out in zip(tds, (a, b), strict=True):
+            for name in CACHE:
+                td["cache", name] = out["next", "cache", name]
+    assert not torch.equal(a["action_chunk"], b["action_chunk"])  # the last step, lag 1
+    with pytest.raises(ValueError, match="reuse_shift needs a cache_max_age"):
+        RoutedVLAPolicy(tiny_teacher(), mode="cache", reuse_shift=True)
+
+
+def test_shift_chunk_repeats_the_last_action_and_entry_lag_counts_from_the_write():
+    from ac2vla_rl.models.action_head import shift_chunk
+    from ac2vla_rl.models.cache import entry_lag
+
+    c = torch.arange(12.0).reshape(1, 4, 3).repeat(3, 1, 1)
+    out = shift_chunk(c, torch.tensor([0, 1, 9]))
+    assert torch.equal(out[0], c[0])
+    assert torch.equal(out[1], torch.cat((c[1, 1:], c[1, 3:])))
+    assert torch.equal(out[2], c[2, 3:].expand(4, 3))
+    age = torch.tensor([[0, 2, 5]])
+    assert entry_lag(age.expand(3, 3), torch.tensor([0, 2, -1])).tolist() == [1, 6, 0]
+
+
 def test_fresh_entries_expire_at_max_age_and_writes_replace_the_expired_key():
     valid = torch.tensor([[True, True, False]])
     age = torch.tensor([[0, 3, 0]])

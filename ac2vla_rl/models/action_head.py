@@ -40,6 +40,7 @@ __all__ = [
     "DiffusionActionHead",
     "alphas_cumprod",
     "ddim_timesteps",
+    "shift_chunk",
     "timestep_embedding",
 ]
 
@@ -82,6 +83,25 @@ def ddim_timesteps(train_steps: int, steps: int) -> list[int]:
     if steps == 1:
         return [train_steps - 1]
     return [round((train_steps - 1) * (1 - i / (steps - 1))) for i in range(steps)]
+
+
+def shift_chunk(chunk: torch.Tensor, lag: torch.Tensor) -> torch.Tensor:
+    """Each chunk ``[B, H+1, A]`` advanced by its ``lag`` ``[B]`` steps: row ``b`` becomes
+    ``chunk[b, lag_b:]`` followed by its last action repeated ``lag_b`` times (lag 0: unchanged).
+
+    A chunk decoded from a feature computed ``lag`` steps ago starts at that older step; the
+    shifted chunk starts now, as when a chunk is executed open loop.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.action_head import shift_chunk
+        >>> c = torch.arange(4.0).reshape(1, 4, 1).repeat(2, 1, 1)
+        >>> shift_chunk(c, torch.tensor([0, 2]))[..., 0].tolist()
+        [[0.0, 1.0, 2.0, 3.0], [2.0, 3.0, 3.0, 3.0]]
+    """
+    k = chunk.shape[1]
+    idx = (torch.arange(k, device=chunk.device)[None] + lag.reshape(-1, 1)).clamp(max=k - 1)
+    return chunk.gather(1, idx[..., None].expand(-1, -1, chunk.shape[-1]))
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

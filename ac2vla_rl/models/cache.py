@@ -49,6 +49,7 @@ __all__ = [
     "cache_lookup",
     "cache_update",
     "delta_proxy",
+    "entry_lag",
     "fresh_entries",
     "hash_projection",
     "splitmix64",
@@ -283,6 +284,23 @@ def cache_lookup(
     )
     z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
     return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
+
+
+def entry_lag(age: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+    """Steps since the ``z`` of each env's ``slot`` was computed, ``[B]`` int64 (0 where
+    ``slot`` is -1, a miss), read from the cache state *before* this step's update: an entry
+    written at step ``s`` has age 0 at step ``s + 1``'s lookup, so its lag is ``age + 1``.
+
+    Meaningful when hits do not refresh ages (a ``cache_max_age`` is set).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import entry_lag
+        >>> entry_lag(torch.tensor([[0, 2], [1, 0]]), torch.tensor([1, -1])).tolist()
+        [3, 0]
+    """
+    lag = age.gather(1, slot.clamp_min(0)[:, None])[:, 0] + 1
+    return torch.where(slot >= 0, lag, torch.zeros_like(lag))
 
 
 def fresh_entries(valid: torch.Tensor, age: torch.Tensor, max_age: int | None) -> torch.Tensor:

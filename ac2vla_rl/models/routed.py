@@ -47,11 +47,13 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
+from ac2vla_rl.models.action_head import shift_chunk
 from ac2vla_rl.models.cache import (
     CacheState,
     cache_key,
     cache_lookup,
     cache_update,
+    entry_lag,
     fresh_entries,
     hash_projection,
     vision_pool,
@@ -242,6 +244,11 @@ class RoutedVLA(nn.Module):
         for layer in routing.static_drop or ():
             if not 0 <= layer < L:
                 raise ValueError(f"static_drop layer {layer} out of range [0, {L - 1}]")
+        if routing.reuse_shift and routing.cache_max_age is None:
+            raise ValueError(
+                "reuse_shift needs a cache_max_age: without one a hit refreshes its entry's "
+                "age, so the steps since its z was computed are not known"
+            )
 
     @property
     def config(self):
@@ -635,6 +642,10 @@ class RoutedVLA(nn.Module):
             timer.lap("scatter")
         # line 21: the DiT head on every sample's z
         chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
+        if self.routing.reuse_shift and look is not None and bool(hit.any()):
+            # a reused z saw an older frame: its chunk is advanced to this step
+            lag = torch.where(hit, entry_lag(cache.age, look.slot), torch.zeros_like(look.slot))
+            chunk = shift_chunk(chunk, lag)
         if timer is not None:
             timer.lap("head")
         p_cache = None if gates is None else gates.p_cache

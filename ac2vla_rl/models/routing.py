@@ -130,6 +130,17 @@ class RoutingConfig:
             "(none: no limit)"
         },
     )
+    #: on a cache hit, execute the chunk decoded from the cached feature from the index of
+    #: its lag (the steps since that z was computed), instead of from index 0: the cached z
+    #: saw an older frame, so its chunk starts at that older step (action chunking's open-loop
+    #: execution; the last action repeats at the chunk's end)
+    reuse_shift: bool = field(
+        default=False,
+        metadata={
+            "help": "on a cache hit, execute the cached feature's chunk from the index of its "
+            "lag (the steps since it was computed) instead of index 0"
+        },
+    )
     #: the token axis prunes after this many backbone layers: they run on every vision token
     #: (and the layer gates still apply to them), then Compact and RoPEAlign keep the chosen
     #: tokens' hidden states for the remaining layers (0: the paper's pruning before the
