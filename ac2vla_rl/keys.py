@@ -57,4 +57,4 @@ CONTEXT_KEYS = ("prev_action", "action_delta_norm", "step_count")
 
 #: the root of the cognition-cache entries, and the entries (CognitionCacheTransform)
 CACHE = "cache"
-CACHE_FIELDS = ("z", "key", "valid", "age", "hits", "requests")
+CACHE_FIELDS = ("z", "key", "valid", "age", "hits", "requests", "chunk")

@@ -25,7 +25,7 @@ from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 FIXTURE = Path(__file__).parent / "fixtures" / "routing_behaviour.pt"
 STEPS, BATCH, SLOTS = 6, 2, 3
-CACHE = ("z", "key", "valid", "age", "hits", "requests")
+CACHE = ("z", "key", "valid", "age", "hits", "requests", "chunk")
 OUT_KEYS = (
     "action",
     "action_chunk",
@@ -137,9 +137,10 @@ def _observations(cfg: VLAConfig) -> list[TensorDict]:
     return out
 
 
-def _empty_cache(d: int) -> dict:
+def _empty_cache(d: int, chunk_shape: tuple[int, int] = (16, 7)) -> dict:
     z = torch.zeros
     return {
+        "chunk": z(BATCH, SLOTS, *chunk_shape),
         "z": z(BATCH, SLOTS, d),
         "key": z(BATCH, SLOTS, 2, dtype=torch.long),
         "valid": z(BATCH, SLOTS, dtype=torch.bool),
@@ -217,6 +218,9 @@ def test_fixture_exercises_hits_pruning_and_skipping(fixture_state):
 def test_outputs_bit_identical_to_the_recorded_fixture(fixture_state, name):
     teacher, router, vis = _models(fixture_state)
     got = run_case(name, teacher, router, vis)
+    # the fixture predates the cache's chunk entry (the default hit_chunk "decode" never reads
+    # it); every other output must be unchanged
+    got.pop("next/cache/chunk", None)
     want = fixture_state["cases"][name]
     assert sorted(got) == sorted(want)
     for key, value in want.items():

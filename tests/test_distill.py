@@ -259,7 +259,7 @@ def test_dagger_policy_records_the_students_cache_lookup():
     td = frames(1, teacher.config).exclude(CUE, Z_TEACHER, CACHE_AVAILABLE, Z_CACHED, "episode")
     td["action_delta_norm"] = torch.zeros(1, 1)
     td["is_init"] = torch.ones(1, 1, dtype=torch.bool)
-    names = ("z", "key", "valid", "age", "hits", "requests")
+    names = ("z", "key", "valid", "age", "hits", "requests", "chunk")
     for name, value in zip(names, CacheState.empty(1, 4, 32), strict=True):
         td["cache", name] = value
     dagger = DAggerPolicy(student, beta=1.0, seed=0)

@@ -30,7 +30,7 @@ from ac2vla_rl.models.routing import METHODS, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.transforms import ActionContextTransform
 
-CACHE = ("z", "key", "valid", "age", "hits", "requests")
+CACHE = ("z", "key", "valid", "age", "hits", "requests", "chunk")
 TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
 
 
@@ -207,7 +207,7 @@ def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
     )
     td = obs(3)
     cache = CacheState.empty(3, 4, 32)
-    for name, value in zip(("z", "key", "valid", "age", "hits", "requests"), cache, strict=True):
+    for name, value in zip(("z", "key", "valid", "age", "hits", "requests", "chunk"), cache, strict=True):
         td["cache", name] = value
     for step in range(3):
         a = dense(td.clone())
@@ -350,13 +350,13 @@ def test_cache_hit_counts_no_backbone_flops_and_returns_the_stored_z():
     pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
     td = obs(1)
     for name, value in zip(
-        ("z", "key", "valid", "age", "hits", "requests"), CacheState.empty(1, 4, 32), strict=True
+        ("z", "key", "valid", "age", "hits", "requests", "chunk"), CacheState.empty(1, 4, 32), strict=True
     ):
         td["cache", name] = value
     first = pol(td.clone())
     assert first["route", "cache_request"].item() and not first["route", "cache_hit"].item()
     nxt = td.clone()
-    for name in ("z", "key", "valid", "age", "hits", "requests"):
+    for name in ("z", "key", "valid", "age", "hits", "requests", "chunk"):
         nxt["cache", name] = first["next", "cache", name]
     f_miss = _count(lambda: pol(td.clone()))
     f_hit = _count(lambda: pol(nxt.clone()))
@@ -437,13 +437,13 @@ def test_cache_max_age_bounds_how_long_a_cached_feature_is_reused(max_age):
         assert int(out["next", "cache", "valid"].sum()) == 1
 
 
-def test_reuse_shift_advances_a_hit_chunk_by_the_steps_since_its_feature_was_computed():
+def test_hit_chunk_shift_advances_a_hit_chunk_by_the_steps_since_its_feature_was_computed():
     # the same observation at every step, age limit 3: miss, then hits of lag 1, 2, 3, then a miss
     from ac2vla_rl.models.action_head import shift_chunk
 
     kw = dict(mode="cache", tau_cache=0.0, seed=0, cache_max_age=3)
     plain = RoutedVLAPolicy(tiny_teacher(), **kw)
-    shifted = RoutedVLAPolicy(tiny_teacher(), reuse_shift=True, **kw)
+    shifted = RoutedVLAPolicy(tiny_teacher(), hit_chunk="shift", **kw)
     tds = [obs(1), obs(1)]
     for td in tds:
         for name, value in zip(CACHE, CacheState.empty(1, 4, 32), strict=True):
@@ -459,8 +459,41 @@ def test_reuse_shift_advances_a_hit_chunk_by_the_steps_since_its_feature_was_com
             for name in CACHE:
                 td["cache", name] = out["next", "cache", name]
     assert not torch.equal(a["action_chunk"], b["action_chunk"])  # the last step, lag 1
-    with pytest.raises(ValueError, match="reuse_shift needs a cache_max_age"):
-        RoutedVLAPolicy(tiny_teacher(), mode="cache", reuse_shift=True)
+    with pytest.raises(ValueError, match="hit_chunk 'shift' needs a cache_max_age"):
+        RoutedVLAPolicy(tiny_teacher(), mode="cache", hit_chunk="shift")
+    with pytest.raises(ValueError, match="unknown hit_chunk 'fresh'; accepted: decode, shift"):
+        RoutedVLAPolicy(tiny_teacher(), mode="cache", hit_chunk="fresh", cache_max_age=2)
+
+
+def test_hit_chunk_stored_reuses_the_cached_chunk_advanced_and_never_runs_the_head_on_a_hit():
+    from ac2vla_rl.models.action_head import shift_chunk
+    from ac2vla_rl.models.flops import head_flops
+
+    kw = dict(mode="cache", tau_cache=0.0, seed=0, cache_max_age=3)
+    decode = RoutedVLAPolicy(tiny_teacher(), **kw)
+    stored = RoutedVLAPolicy(tiny_teacher(), hit_chunk="stored", **kw)
+    calls = []
+    head = stored.vla.sample_actions
+    stored.vla.sample_actions = lambda z, **k: calls.append(z.shape[0]) or head(z, **k)
+    tds = [obs(1), obs(1)]
+    for td in tds:
+        for name, value in zip(CACHE, CacheState.empty(1, 4, 32), strict=True):
+            td["cache", name] = value
+    first = None
+    for step, lag in enumerate([0, 1, 2, 3, 0, 1]):
+        a, b = decode(tds[0].clone()), stored(tds[1].clone())
+        assert bool(b["route", "cache_hit"].item()) == (lag > 0)
+        if lag == 0:  # a miss: the head ran and its chunk went into the cache beside z
+            first = b["action_chunk"].clone()
+            assert torch.equal(b["next", "cache", "chunk"][0, :1].reshape(first.shape), first)
+        else:
+            assert torch.equal(b["action_chunk"], shift_chunk(first, torch.tensor([lag])))
+            saved = head_flops(stored.config, 1, None)
+            assert b["route", "flops"].item() == pytest.approx(a["route", "flops"].item() - saved)
+        for td, out in zip(tds, (a, b), strict=True):
+            for name in CACHE:
+                td["cache", name] = out["next", "cache", name]
+    assert calls == [1, 1]  # the two misses only
 
 
 def test_shift_chunk_repeats_the_last_action_and_entry_lag_counts_from_the_write():
@@ -651,7 +684,7 @@ def test_baseline_methods_run_and_decide_their_own_axis():
     teacher = tiny_teacher(n_layers=4)
     td = obs(2)
     for name, value in zip(
-        ("z", "key", "valid", "age", "hits", "requests"), CacheState.empty(2, 4, 32), strict=True
+        ("z", "key", "valid", "age", "hits", "requests", "chunk"), CacheState.empty(2, 4, 32), strict=True
     ):
         td["cache", name] = value
     fast = RoutedVLAPolicy(teacher, method="fastv-style", keep_ratio=0.3, fastv_layer=1)(td.clone())

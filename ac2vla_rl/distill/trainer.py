@@ -573,6 +573,7 @@ def _gather(policy: RoutedVLAPolicy, opts: DistillOptions, r: int, image_size: i
             opts.max_steps,
             policy.model.cache_slots,
             policy.config.d_model,
+            (policy.config.chunk_len, policy.config.action_dim),
         )
         seed = opts.seed + 1000 * r + 100 * i
         t0 = time.perf_counter()
@@ -597,10 +598,12 @@ def _gather(policy: RoutedVLAPolicy, opts: DistillOptions, r: int, image_size: i
     return torch.cat(parts)
 
 
-def _make_gather_env(task, image_size, max_steps, slots, dim):
+def _make_gather_env(task, image_size, max_steps, slots, dim, chunk_shape):
     from ac2vla_rl.eval.success import make_eval_env
     from ac2vla_rl.transforms import CognitionCacheTransform
 
     env = make_eval_env(task, image_size=image_size, max_steps=max_steps)
-    env.append_transform(CognitionCacheTransform(slots=slots, feature_dim=dim))
+    env.append_transform(
+        CognitionCacheTransform(slots=slots, feature_dim=dim, chunk_shape=chunk_shape)
+    )
     return env

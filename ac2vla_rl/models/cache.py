@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from ac2vla_rl.keys import CACHE_FIELDS
 
 __all__ = [
+    "DEFAULT_CHUNK_SHAPE",
     "HASH_MASK",
     "CacheState",
     "cache_layout",
@@ -63,10 +64,17 @@ HASH_MASK = (1 << 63) - 1
 _M1, _M2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 
 
-def cache_layout(slots: int, dim: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+#: the action chunk shape ``(H + 1, A)`` of the shipped teacher (``VLAConfig`` defaults)
+DEFAULT_CHUNK_SHAPE = (16, 7)
+
+
+def cache_layout(
+    slots: int, dim: int, chunk_shape: tuple[int, int] = DEFAULT_CHUNK_SHAPE
+) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
     """The cache layout, defined once: each entry's per-env shape and dtype for ``slots`` slots
-    of ``dim``-sized features (:class:`CacheState`, the
-    :class:`~ac2vla_rl.transforms.CognitionCacheTransform` spec and the policies read it).
+    of ``dim``-sized features and the action chunks ``chunk_shape`` decoded from them
+    (:class:`CacheState`, the :class:`~ac2vla_rl.transforms.CognitionCacheTransform` spec and
+    the policies read it).
 
     Examples:
         >>> from ac2vla_rl.models.cache import cache_layout
@@ -80,12 +88,14 @@ def cache_layout(slots: int, dim: int) -> dict[str, tuple[tuple[int, ...], torch
         "age": ((slots,), torch.int64),
         "hits": ((1,), torch.int64),
         "requests": ((1,), torch.int64),
+        "chunk": ((slots, *chunk_shape), torch.float32),
     }
 
 
 class CacheState(NamedTuple):
     """One batch of per-env caches: ``z`` ``[B, K, d]``, ``key`` ``[B, K, 2]``, ``valid``
-    ``[B, K]``, ``age`` ``[B, K]``, ``hits`` ``[B, 1]``, ``requests`` ``[B, 1]``
+    ``[B, K]``, ``age`` ``[B, K]``, ``hits`` ``[B, 1]``, ``requests`` ``[B, 1]``, ``chunk``
+    ``[B, K, H+1, A]`` (the action chunk decoded when each ``z`` was written)
     (:func:`cache_layout`; the :class:`~ac2vla_rl.transforms.CognitionCacheTransform` entries).
 
     Examples:
@@ -100,11 +110,19 @@ class CacheState(NamedTuple):
     age: torch.Tensor
     hits: torch.Tensor
     requests: torch.Tensor
+    chunk: torch.Tensor
 
     @classmethod
-    def empty(cls, batch: int, slots: int, dim: int, device: Any = None) -> CacheState:
+    def empty(
+        cls,
+        batch: int,
+        slots: int,
+        dim: int,
+        device: Any = None,
+        chunk_shape: tuple[int, int] = DEFAULT_CHUNK_SHAPE,
+    ) -> CacheState:
         """An empty cache for ``batch`` envs."""
-        layout = cache_layout(slots, dim)
+        layout = cache_layout(slots, dim, chunk_shape)
         return cls(
             *(
                 torch.zeros(batch, *shape, dtype=dtype, device=device)
@@ -330,7 +348,9 @@ def cache_update(
     hit_slot: torch.Tensor,
     write: torch.Tensor,
     refresh_hits: bool = True,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    chunk: torch.Tensor | None = None,
+    new_chunk: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, ...]:
     """One step of the LRU cache per env, out of place.
 
     Every valid slot ages by one; a hit slot (``hit_slot >= 0``) is refreshed to age 0 when
@@ -345,10 +365,14 @@ def cache_update(
         hit_slot: int64 ``[B]`` from :func:`cache_lookup`.
         write: bool ``[B]`` (``request & ~hit`` in Algorithm 1).
         refresh_hits: reset a hit slot's age (LRU); False with a reuse age limit.
+        chunk, new_chunk: the cached action chunks ``[B, K, H+1, A]`` and this step's
+            ``[B, H+1, A]``, written into the same slots as ``new_z`` (both or neither).
 
     Returns:
-        the new ``(z, key, valid, age)``.
+        the new ``(z, key, valid, age)``, and the new ``chunk`` last when ``chunk`` is given.
     """
+    if (chunk is None) != (new_chunk is None):
+        raise ValueError("cache_update takes both chunk and new_chunk, or neither")
     # selections only (no boolean indexing, so it compiles to one graph with static shapes)
     slots = torch.arange(valid.shape[1], device=valid.device)
     age = torch.where(valid, age + 1, torch.zeros_like(age))
@@ -365,4 +389,7 @@ def cache_update(
     key = torch.where(put[..., None], query[:, None], key)
     valid = valid | put
     age = torch.where(put, torch.zeros_like(age), age)
-    return z, key, valid, age
+    if chunk is None:
+        return z, key, valid, age
+    chunk = torch.where(put[..., None, None], new_chunk[:, None].to(chunk.dtype), chunk)
+    return z, key, valid, age, chunk

@@ -10,8 +10,12 @@
    ``z`` (lines 6-11);
 4. for the samples without a hit only (a sub-batch: hit samples never enter the backbone):
    ``TopKMask``, ``BinGate``, ``Compact``, ``RoPEAlign`` and the compacted, layer-gated backbone
-   (lines 12-16); write-back of ``z`` where requested and missed (lines 17-18);
-5. the DiT head on every sample's ``z`` (line 21).
+   (lines 12-16);
+5. the DiT head on every sample's ``z`` (line 21). On a hit, ``RoutingConfig.hit_chunk`` says
+   which chunk runs: the head's on the cached ``z`` (``"decode"``, the paper), that chunk
+   advanced by the steps since the cached ``z`` was computed (``"shift"``), or the chunk decoded
+   with the cached ``z``, stored beside it and advanced, with no head run (``"stored"``);
+6. write-back of ``z`` and its chunk where requested and missed (lines 17-18).
 
 The options (method, axes, budgets) are one :class:`~ac2vla_rl.models.routing.RoutingConfig`.
 Each method (``"ac2"``, ``"visual-only"``, ``"fastv-style"``, ``"visual-similarity-cache"``,
@@ -94,13 +98,16 @@ FUSED_LAYER_SETS = 4
 
 class CacheLookup(NamedTuple):
     """The cache key and lookup of a step (``B`` envs): ``key`` int64 ``[B, 2]``, ``hit`` bool
-    ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit) and
-    ``slot`` ``[B]`` (its slot)."""
+    ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit),
+    ``slot`` ``[B]`` (its slot), ``chunk`` ``[B, H+1, A]`` (the chunk decoded with that feature)
+    and ``lag`` int64 ``[B]`` (the steps since it was computed; 0 on a miss)."""
 
     key: torch.Tensor
     hit: torch.Tensor
     z: torch.Tensor
     slot: torch.Tensor
+    chunk: torch.Tensor
+    lag: torch.Tensor
 
 
 class RoutedStep(NamedTuple):
@@ -244,10 +251,10 @@ class RoutedVLA(nn.Module):
         for layer in routing.static_drop or ():
             if not 0 <= layer < L:
                 raise ValueError(f"static_drop layer {layer} out of range [0, {L - 1}]")
-        if routing.reuse_shift and routing.cache_max_age is None:
+        if routing.hit_chunk != "decode" and routing.cache_max_age is None:
             raise ValueError(
-                "reuse_shift needs a cache_max_age: without one a hit refreshes its entry's "
-                "age, so the steps since its z was computed are not known"
+                f"hit_chunk {routing.hit_chunk!r} needs a cache_max_age: without one a hit "
+                "refreshes its entry's age, so the steps since its z was computed are not known"
             )
 
     @property
@@ -366,7 +373,8 @@ class RoutedVLA(nn.Module):
         )
         valid = fresh_entries(cache.valid, cache.age, self.routing.cache_max_age)
         hit, z, slot = cache_lookup(cache.z, cache.key, valid, key)
-        return CacheLookup(key, hit, z, slot)
+        chunk = cache.chunk[torch.arange(slot.shape[0], device=slot.device), slot.clamp_min(0)]
+        return CacheLookup(key, hit, z, slot, chunk, entry_lag(cache.age, slot))
 
     def backbone_z(
         self,
@@ -621,7 +629,13 @@ class RoutedVLA(nn.Module):
             flops[hit] -= proprio_token_flops(cfg)
             token_mask[hit] = False
             layer_mask[hit] = False
-        # lines 17-18: write z where requested and missed (LRU)
+        if timer is not None:
+            timer.lap("scatter")
+        # line 21: the DiT head on every sample's z (hit_chunk "stored": on the misses only)
+        chunk = self._head(z, look, hit, miss, flops, generator, ddim_steps)
+        if timer is not None:
+            timer.lap("head")
+        # lines 17-18: write z (and its chunk) where requested and missed (LRU)
         new_cache = None
         if look is not None and fast is not None:  # the same, as one compiled graph
             new_cache = fast.call(
@@ -634,20 +648,13 @@ class RoutedVLA(nn.Module):
                 z,
                 request,
                 hit,
+                chunk,
                 state=self._graph_state(),
             )
         elif look is not None:
-            new_cache = self.write_back(cache, look, z, request, hit)
+            new_cache = self.write_back(cache, look, z, request, hit, chunk)
         if timer is not None:
-            timer.lap("scatter")
-        # line 21: the DiT head on every sample's z
-        chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
-        if self.routing.reuse_shift and look is not None and bool(hit.any()):
-            # a reused z saw an older frame: its chunk is advanced to this step
-            lag = torch.where(hit, entry_lag(cache.age, look.slot), torch.zeros_like(look.slot))
-            chunk = shift_chunk(chunk, lag)
-        if timer is not None:
-            timer.lap("head")
+            timer.lap("write_back")
         p_cache = None if gates is None else gates.p_cache
         layer_probs = None if gates is None else gates.layer_probs
         ones = torch.ones
@@ -785,6 +792,35 @@ class RoutedVLA(nn.Module):
             cache=cache,
         )
 
+    def _head(
+        self,
+        z: torch.Tensor,
+        look: CacheLookup | None,
+        hit: torch.Tensor,
+        miss: torch.Tensor,
+        flops: torch.Tensor,
+        generator: torch.Generator | None,
+        ddim_steps: int | None,
+    ) -> torch.Tensor:
+        """Line 21, the action chunks ``[B, H+1, A]``: the DiT head on ``z``, and on a cache hit
+        the chunk ``routing.hit_chunk`` asks for (``flops`` ``[B]`` loses the head's FLOPs on
+        the hits that do not run it)."""
+        t, mode = self.teacher, self.routing.hit_chunk
+        b = z.shape[0]
+        if look is None or mode == "decode" or miss.numel() == b:
+            return t.sample_actions(z, generator=generator, steps=ddim_steps)
+        if mode == "shift":  # a reused z saw an older frame: its chunk is advanced to this step
+            chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
+            return shift_chunk(chunk, look.lag)
+        # "stored": the chunk decoded with the cached z, advanced; the head runs on misses only
+        chunk = shift_chunk(look.chunk, look.lag).to(z.dtype)
+        flops[hit] -= head_flops(self.config, 1, ddim_steps)
+        if miss.numel():
+            chunk[miss] = t.sample_actions(z[miss], generator=generator, steps=ddim_steps).to(
+                chunk.dtype
+            )
+        return chunk
+
     def write_back(
         self,
         cache: CacheState,
@@ -792,10 +828,12 @@ class RoutedVLA(nn.Module):
         z: torch.Tensor,
         request: torch.Tensor,
         hit: torch.Tensor,
+        chunk: torch.Tensor,
     ) -> CacheState:
-        """Lines 17-18: ``C.Put(k, z)`` where requested and missed, the hit slot refreshed (LRU,
-        unless ``cache_max_age`` bounds reuse), and the episode's hit/request counts."""
-        new_z, new_key, new_valid, new_age = cache_update(
+        """Lines 17-18: ``C.Put(k, z)`` (and the chunk decoded from ``z``) where requested and
+        missed, the hit slot refreshed (LRU, unless ``cache_max_age`` bounds reuse), and the
+        episode's hit/request counts."""
+        new_z, new_key, new_valid, new_age, new_chunk = cache_update(
             cache.z,
             cache.key,
             cache.valid,
@@ -805,6 +843,8 @@ class RoutedVLA(nn.Module):
             hit_slot=torch.where(hit, look.slot, torch.full_like(look.slot, -1)),
             write=request & ~hit,
             refresh_hits=self.routing.cache_max_age is None,
+            chunk=cache.chunk,
+            new_chunk=chunk,
         )
         return CacheState(
             new_z,
@@ -813,6 +853,7 @@ class RoutedVLA(nn.Module):
             new_age,
             cache.hits + hit[:, None].long(),
             cache.requests + request[:, None].long(),
+            new_chunk,
         )
 
 
@@ -844,10 +885,11 @@ def _write_back(
     z: torch.Tensor,
     request: torch.Tensor,
     hit: torch.Tensor,
+    chunk: torch.Tensor,
 ) -> CacheState:
     """:meth:`RoutedVLA.write_back` (lines 17-18) as a module-level function (what the compiled
     path runs as one graph)."""
-    return routed.write_back(cache, look, z, request, hit)
+    return routed.write_back(cache, look, z, request, hit, chunk)
 
 
 def _fused_z(

@@ -31,7 +31,7 @@ from typing import Any
 
 from ac2vla_rl.models.config import dataclass_from_dict
 
-__all__ = ["AXES", "METHODS", "RoutingConfig", "parse_axes"]
+__all__ = ["AXES", "HIT_CHUNKS", "METHODS", "RoutingConfig", "parse_axes"]
 
 #: the three ways of saving compute
 AXES = ("cache", "tokens", "layers")
@@ -45,6 +45,8 @@ METHODS: dict[str, tuple[str, ...]] = {
 }
 #: how kept vision tokens weigh in attention (RoutingConfig.token_weighting)
 TOKEN_WEIGHTINGS = ("none", "cells")
+#: a cache hit's action chunk (``RoutingConfig.hit_chunk``)
+HIT_CHUNKS = ("decode", "shift", "stored")
 #: the methods whose gates come from a learned router
 ROUTER_METHODS = ("ac2", "visual-only")
 
@@ -130,15 +132,20 @@ class RoutingConfig:
             "(none: no limit)"
         },
     )
-    #: on a cache hit, execute the chunk decoded from the cached feature from the index of
-    #: its lag (the steps since that z was computed), instead of from index 0: the cached z
-    #: saw an older frame, so its chunk starts at that older step (action chunking's open-loop
-    #: execution; the last action repeats at the chunk's end)
-    reuse_shift: bool = field(
-        default=False,
+    #: the action chunk of a cache hit. ``"decode"`` (the paper): the head decodes the cached
+    #: z and the chunk runs from its index 0. The cached z saw an older frame, so its chunk
+    #: starts at that older step: ``"shift"`` decodes the cached z and advances the chunk by its
+    #: lag (the steps since that z was computed; the last action repeats at the end), and
+    #: ``"stored"`` advances the chunk decoded when that z was computed, stored beside it in
+    #: the cache, so the head does not run on a hit (action chunking's open-loop execution).
+    #: ``"shift"`` and ``"stored"`` need a ``cache_max_age`` (the lag is known only when hits
+    #: do not refresh an entry's age)
+    hit_chunk: str = field(
+        default="decode",
         metadata={
-            "help": "on a cache hit, execute the cached feature's chunk from the index of its "
-            "lag (the steps since it was computed) instead of index 0"
+            "help": "a cache hit's action chunk: decode (the head on the cached z), shift (the "
+            "same, advanced by the steps since that z was computed) or stored (the chunk "
+            "decoded with that z, advanced; the head does not run)"
         },
     )
     #: the token axis prunes after this many backbone layers: they run on every vision token
@@ -189,6 +196,10 @@ class RoutingConfig:
                 raise ValueError(f"{name} must be >= 0 or None, got {value}")
         if self.cache_max_age is not None and self.cache_max_age < 1:
             raise ValueError(f"cache_max_age must be >= 1 or None, got {self.cache_max_age}")
+        if self.hit_chunk not in HIT_CHUNKS:
+            raise ValueError(
+                f"unknown hit_chunk {self.hit_chunk!r}; accepted: {', '.join(HIT_CHUNKS)}"
+            )
         if self.prune_after < 0:
             raise ValueError(f"prune_after must be >= 0, got {self.prune_after}")
         if self.cache_slots < 1:

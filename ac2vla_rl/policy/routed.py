@@ -221,7 +221,9 @@ class RoutedVLAPolicy(VLAPolicyBase):
         self.in_keys = ["pixels", "proprio", "task_id"]
         if self.model.axes:
             self.in_keys += list(CONTEXT_KEYS)
-        self._cache_layout = cache_layout(self.model.cache_slots, self.config.d_model)
+        self._cache_layout = cache_layout(
+            self.model.cache_slots, self.config.d_model, self._chunk_shape
+        )
         if self.needs_cache:
             self.in_keys += [(CACHE, k) for k in self._cache_layout]
         self.out_keys = ["action", "action_chunk", *GATE_KEYS, *ROUTE_KEYS]
@@ -308,8 +310,14 @@ class RoutedVLAPolicy(VLAPolicyBase):
         from ac2vla_rl.transforms import CognitionCacheTransform
 
         return CognitionCacheTransform(
-            slots=self.model.cache_slots, feature_dim=self.config.d_model
+            slots=self.model.cache_slots,
+            feature_dim=self.config.d_model,
+            chunk_shape=self._chunk_shape,
         )
+
+    @property
+    def _chunk_shape(self) -> tuple[int, int]:
+        return (self.config.chunk_len, self.config.action_dim)
 
     @property
     def routing(self) -> RoutingConfig:
@@ -343,7 +351,8 @@ class RoutedVLAPolicy(VLAPolicyBase):
     def _read_cache(self, tensordict: TensorDictBase) -> CacheState:
         hint = (
             f"add CognitionCacheTransform(slots={self.model.cache_slots}, "
-            f"feature_dim={self.config.d_model}) to the env (policy.cache_transform())"
+            f"feature_dim={self.config.d_model}, chunk_shape={self._chunk_shape}) to the env "
+            "(policy.cache_transform())"
         )
         return CacheState(
             *(

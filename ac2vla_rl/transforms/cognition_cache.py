@@ -17,7 +17,7 @@ from torchrl.data.tensor_specs import Binary, Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 
 from ac2vla_rl.keys import CACHE, CACHE_FIELDS
-from ac2vla_rl.models.cache import cache_layout
+from ac2vla_rl.models.cache import DEFAULT_CHUNK_SHAPE, cache_layout
 
 __all__ = [
     "CACHE_KEY",
@@ -100,7 +100,9 @@ class CognitionCacheTransform(TensorDictPrimer):
     * ``("cache", "valid")``: ``bool [K]``, slot occupied;
     * ``("cache", "age")``: ``int64 [K]``, slot age (maintained by the policy);
     * ``("cache", "hits")``: ``int64 [1]``, hits in the current episode;
-    * ``("cache", "requests")``: ``int64 [1]``, lookups in the current episode.
+    * ``("cache", "requests")``: ``int64 [1]``, lookups in the current episode;
+    * ``("cache", "chunk")``: ``float32 [K, *chunk_shape]``, the action chunk decoded with
+      each cached feature (read on a hit by ``RoutingConfig(hit_chunk="stored")``).
 
     The transform never modifies the content during a step: the policy does.
     Running statistics are plain Python integers (:attr:`total_hits`,
@@ -117,6 +119,8 @@ class CognitionCacheTransform(TensorDictPrimer):
     Args:
         slots (int): number of cache slots ``K``.
         feature_dim (int): feature size ``d``.
+        chunk_shape (tuple[int, int], optional): an action chunk's shape ``(H + 1, A)``.
+            Defaults to the shipped teacher's ``(16, 7)``.
 
     Keyword Args:
         cache_key (NestedKey, optional): root of the cache entries. Defaults to ``"cache"``.
@@ -152,6 +156,7 @@ class CognitionCacheTransform(TensorDictPrimer):
         self,
         slots: int,
         feature_dim: int,
+        chunk_shape: tuple[int, int] = DEFAULT_CHUNK_SHAPE,
         *,
         cache_key: NestedKey = CACHE_KEY,
         reset_key: NestedKey | None = None,
@@ -161,8 +166,16 @@ class CognitionCacheTransform(TensorDictPrimer):
             raise ValueError(f"slots and feature_dim must be >= 1, got {slots=}, {feature_dim=}.")
         self.slots = int(slots)
         self.feature_dim = int(feature_dim)
+        chunk_shape = tuple(int(n) for n in chunk_shape)
+        if len(chunk_shape) != 2 or min(chunk_shape) < 1:
+            raise ValueError(
+                f"chunk_shape must be (H + 1, A) with both >= 1, got {tuple(chunk_shape)}"
+            )
+        self.chunk_shape: tuple[int, int] = chunk_shape
         self.cache_key = unravel_key(cache_key)
-        cache_spec = self.make_cache_spec(self.slots, self.feature_dim, device=device)
+        cache_spec = self.make_cache_spec(
+            self.slots, self.feature_dim, device=device, chunk_shape=self.chunk_shape
+        )
         primers = Composite(device=device)
         primers[self.cache_key] = cache_spec
         super().__init__(
@@ -179,9 +192,12 @@ class CognitionCacheTransform(TensorDictPrimer):
 
     @staticmethod
     def make_cache_spec(
-        slots: int, feature_dim: int, device: torch.device | str | None = None
+        slots: int,
+        feature_dim: int,
+        device: torch.device | str | None = None,
+        chunk_shape: tuple[int, int] = DEFAULT_CHUNK_SHAPE,
     ) -> Composite:
-        """The unbatched spec of one env's cache (a ``Composite`` with the six leaves of
+        """The unbatched spec of one env's cache (a ``Composite`` with the leaves of
         :func:`~ac2vla_rl.models.cache.cache_layout`)."""
         leaves = {
             name: (
@@ -189,13 +205,13 @@ class CognitionCacheTransform(TensorDictPrimer):
                 if dtype is torch.bool
                 else Unbounded(shape, dtype=dtype, device=device)
             )
-            for name, (shape, dtype) in cache_layout(slots, feature_dim).items()
+            for name, (shape, dtype) in cache_layout(slots, feature_dim, chunk_shape).items()
         }
         return Composite(leaves, device=device)
 
     @property
     def cache_keys(self) -> list[tuple[str, ...]]:
-        """The six nested cache keys, e.g. ``("cache", "z")``."""
+        """The nested cache keys, e.g. ``("cache", "z")``."""
         root = _as_tuple(self.cache_key)
         return [(*root, name) for name in CACHE_FIELDS]
 
@@ -244,7 +260,9 @@ class CognitionCacheTransform(TensorDictPrimer):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         present = set(tensordict.keys(True, True))
-        spec = self.make_cache_spec(self.slots, self.feature_dim, device=tensordict.device)
+        spec = self.make_cache_spec(
+            self.slots, self.feature_dim, device=tensordict.device, chunk_shape=self.chunk_shape
+        )
         root = _as_tuple(self.cache_key)
         for name in CACHE_FIELDS:
             key = (*root, name)
@@ -255,5 +273,6 @@ class CognitionCacheTransform(TensorDictPrimer):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(slots={self.slots}, feature_dim={self.feature_dim}, "
+            f"chunk_shape={self.chunk_shape}, "
             f"cache_key={self.cache_key!r})"
         )
