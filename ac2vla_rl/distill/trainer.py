@@ -130,7 +130,9 @@ class DistillOptions:
     )
     weights: LossWeights = field(default_factory=LossWeights, metadata={"help": "loss weights"})
     routing: RoutingConfig = field(
-        default_factory=lambda: RoutingConfig(token_weighting="cells", cache_max_age=3),
+        default_factory=lambda: RoutingConfig(
+            token_weighting="cells", cache_max_age=3, hit_chunk="stored"
+        ),
         metadata={"help": "routing options of the student"},
     )
     hidden: int = field(default=128, metadata={"help": "router hidden width"})
