@@ -19,7 +19,9 @@ median would hide them whenever fewer than half the steps hit), with p90 beside 
 Routed means the fixed budgets of the issue: an untrained router (``--router none``) forced to
 keep ratio 0.4, ``--layers-skipped`` (2) of 6 layers skipped and tau_cache 0.2 (an untrained
 router's p_cache is 0.5, so it requests reuse at every step). ``--router default`` times the
-shipped router with its saved options instead. Also printed: the per-stage cost of the routed
+shipped router with its saved options instead. ``--hit-chunk stored --cache-max-age 3`` times
+the shipped router's way of serving a hit (the chunk stored with the cached feature, advanced;
+no head run) at the same budgets. Also printed: the per-stage cost of the routed
 step, eager and compiled (:data:`ac2vla_rl.models.stage_timer.ROUTED_STAGES`, plus the policy's
 tensordict I/O), whether compiled actions equal eager ones, and the compile warm-up.
 
@@ -62,6 +64,10 @@ def make_policies(args, compile: bool) -> dict[str, DenseVLAPolicy | RoutedVLAPo
             "num_layers_skipped": args.layers_skipped,
             "tau_cache": 0.2,
         }
+    if args.hit_chunk is not None:
+        budgets["hit_chunk"] = args.hit_chunk
+    if args.cache_max_age is not None:
+        budgets["cache_max_age"] = args.cache_max_age
     torch.manual_seed(0)  # the same untrained router for the eager and the compiled policy
     routed = RoutedVLAPolicy.from_checkpoint(args.teacher, args.router, **budgets, **kw)
     tag = "compiled" if compile else "eager"
@@ -214,6 +220,16 @@ def main() -> None:
         metavar="N",
         help="untimed closed-loop steps on seed + 1 before the timed ones (0: none)",
     )
+    parser.add_argument(
+        "--hit-chunk",
+        default=None,
+        choices=("decode", "shift", "stored"),
+        help="a cache hit's chunk (RoutingConfig.hit_chunk; default: the router's, decode "
+        "for --router none); shift and stored need --cache-max-age",
+    )
+    parser.add_argument(
+        "--cache-max-age", type=int, default=None, help="RoutingConfig.cache_max_age"
+    )
     parser.add_argument("--stage-passes", type=int, default=3, help="passes for the stage table")
     parser.add_argument("--json", default=None, help="also write the results here")
     args = parser.parse_args()
@@ -274,6 +290,8 @@ def main() -> None:
             if args.router == "none"
             else ""
         )
+        + (f", hit_chunk {args.hit_chunk}" if args.hit_chunk else "")
+        + (f", cache_max_age {args.cache_max_age}" if args.cache_max_age else "")
     )
     print(f"{'policy':18s} {'mean ms':>8s} {'p90 ms':>8s} {'MFLOP':>8s} {'hits':>6s}")
     for name, r in results.items():
