@@ -29,8 +29,9 @@ ROUTED_STAGES = (
     "masks",  # request/hit, TopKMask, BinGate, the sub-batch of misses
     "compaction",  # Compact, RoPEAlign, the sequence, cell bias, RoPE angles
     "gated blocks",  # the layer-gated backbone on the misses, final norm
-    "scatter",  # z, masks and FLOPs back into the batch, hits, the cache write-back
-    "head",  # the DiT head's DDIM loop
+    "scatter",  # z, masks and FLOPs back into the batch, hits
+    "head",  # the DiT head's DDIM loop (hit_chunk "stored": misses only; a hit's stored chunk)
+    "write_back",  # the cache write-back of z and its chunk (lines 17-18)
     "output",  # the step's record
 )
 
