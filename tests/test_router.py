@@ -207,7 +207,9 @@ def test_router_keeping_everything_never_reusing_matches_dense_policy_actions():
     )
     td = obs(3)
     cache = CacheState.empty(3, 4, 32)
-    for name, value in zip(("z", "key", "valid", "age", "hits", "requests", "chunk"), cache, strict=True):
+    for name, value in zip(
+        ("z", "key", "valid", "age", "hits", "requests", "chunk"), cache, strict=True
+    ):
         td["cache", name] = value
     for step in range(3):
         a = dense(td.clone())
@@ -350,7 +352,9 @@ def test_cache_hit_counts_no_backbone_flops_and_returns_the_stored_z():
     pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
     td = obs(1)
     for name, value in zip(
-        ("z", "key", "valid", "age", "hits", "requests", "chunk"), CacheState.empty(1, 4, 32), strict=True
+        ("z", "key", "valid", "age", "hits", "requests", "chunk"),
+        CacheState.empty(1, 4, 32),
+        strict=True,
     ):
         td["cache", name] = value
     first = pol(td.clone())
@@ -465,6 +469,33 @@ def test_hit_chunk_shift_advances_a_hit_chunk_by_the_steps_since_its_feature_was
         RoutedVLAPolicy(tiny_teacher(), mode="cache", hit_chunk="fresh", cache_max_age=2)
 
 
+def test_hit_chunk_shift_leaves_a_found_but_unrequested_key_unshifted():
+    # two envs hold still, so both keys are in the cache at step 1; tau_cache is set between
+    # their p_cache, so env `hit` reuses and the other env's found key is a miss (no shift)
+    kw = dict(mode="cache", seed=0, cache_max_age=3, tau_cache=0.0)
+    plain = RoutedVLAPolicy(tiny_teacher(), **kw)
+    shifted = RoutedVLAPolicy(tiny_teacher(), hit_chunk="shift", **kw)
+    td = obs(2)
+    for name, value in zip(CACHE, CacheState.empty(2, 4, 32), strict=True):
+        td["cache", name] = value
+    outs = [plain(td.clone()), shifted(td.clone())]
+    assert torch.equal(outs[0]["action_chunk"], outs[1]["action_chunk"])  # two misses
+    for name in CACHE:
+        td["cache", name] = outs[0]["next", "cache", name]
+    probe = plain(td.clone())  # both found and requested: read p_cache (both draw noise alike)
+    shifted(td.clone())
+    p = probe["gates", "cache"].reshape(-1)
+    assert probe["route", "cache_hit"].all() and p[0] != p[1]
+    hit = int(p.argmax())
+    for pol in (plain, shifted):
+        pol.model.routing.tau_cache = float(p.mean())
+    a, b = plain(td.clone()), shifted(td.clone())
+    assert b["route", "cache_hit"].reshape(-1).tolist() == [i == hit for i in range(2)]
+    miss = 1 - hit
+    assert torch.equal(a["action_chunk"][miss], b["action_chunk"][miss])
+    assert not torch.equal(a["action_chunk"][hit], b["action_chunk"][hit])
+
+
 def test_hit_chunk_stored_reuses_the_cached_chunk_advanced_and_never_runs_the_head_on_a_hit():
     from ac2vla_rl.models.action_head import shift_chunk
     from ac2vla_rl.models.flops import head_flops
@@ -480,7 +511,7 @@ def test_hit_chunk_stored_reuses_the_cached_chunk_advanced_and_never_runs_the_he
         for name, value in zip(CACHE, CacheState.empty(1, 4, 32), strict=True):
             td["cache", name] = value
     first = None
-    for step, lag in enumerate([0, 1, 2, 3, 0, 1]):
+    for lag in [0, 1, 2, 3, 0, 1]:
         a, b = decode(tds[0].clone()), stored(tds[1].clone())
         assert bool(b["route", "cache_hit"].item()) == (lag > 0)
         if lag == 0:  # a miss: the head ran and its chunk went into the cache beside z
@@ -684,7 +715,9 @@ def test_baseline_methods_run_and_decide_their_own_axis():
     teacher = tiny_teacher(n_layers=4)
     td = obs(2)
     for name, value in zip(
-        ("z", "key", "valid", "age", "hits", "requests", "chunk"), CacheState.empty(2, 4, 32), strict=True
+        ("z", "key", "valid", "age", "hits", "requests", "chunk"),
+        CacheState.empty(2, 4, 32),
+        strict=True,
     ):
         td["cache", name] = value
     fast = RoutedVLAPolicy(teacher, method="fastv-style", keep_ratio=0.3, fastv_layer=1)(td.clone())

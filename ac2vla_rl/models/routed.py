@@ -809,11 +809,14 @@ class RoutedVLA(nn.Module):
         b = z.shape[0]
         if look is None or mode == "decode" or miss.numel() == b:
             return t.sample_actions(z, generator=generator, steps=ddim_steps)
-        if mode == "shift":  # a reused z saw an older frame: its chunk is advanced to this step
+        # a reused z saw an older frame: its chunk is advanced to this step (a key found but
+        # not requested is a miss: no shift)
+        lag = torch.where(hit, look.lag, torch.zeros_like(look.lag))
+        if mode == "shift":
             chunk = t.sample_actions(z, generator=generator, steps=ddim_steps)
-            return shift_chunk(chunk, look.lag)
+            return shift_chunk(chunk, lag)
         # "stored": the chunk decoded with the cached z, advanced; the head runs on misses only
-        chunk = shift_chunk(look.chunk, look.lag).to(z.dtype)
+        chunk = shift_chunk(look.chunk, lag).to(z.dtype)
         flops[hit] -= head_flops(self.config, 1, ddim_steps)
         if miss.numel():
             chunk[miss] = t.sample_actions(z[miss], generator=generator, steps=ddim_steps).to(
