@@ -575,7 +575,7 @@ def _gather(policy: RoutedVLAPolicy, opts: DistillOptions, r: int, image_size: i
             opts.max_steps,
             policy.model.cache_slots,
             policy.config.d_model,
-            (policy.config.chunk_len, policy.config.action_dim),
+            policy.config.chunk_shape,
         )
         seed = opts.seed + 1000 * r + 100 * i
         t0 = time.perf_counter()

@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 
 from ac2vla_rl.keys import CACHE_FIELDS
+from ac2vla_rl.models.config import VLAConfig
 
 __all__ = [
     "DEFAULT_CHUNK_SHAPE",
@@ -64,8 +65,8 @@ HASH_MASK = (1 << 63) - 1
 _M1, _M2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 
 
-#: the action chunk shape ``(H + 1, A)`` of the shipped teacher (``VLAConfig`` defaults)
-DEFAULT_CHUNK_SHAPE = (16, 7)
+#: the action chunk shape ``(H + 1, A)`` of the shipped teacher (``VLAConfig``'s defaults)
+DEFAULT_CHUNK_SHAPE = (VLAConfig.chunk_len, VLAConfig.action_dim)
 
 
 def cache_layout(

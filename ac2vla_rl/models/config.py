@@ -158,6 +158,11 @@ class VLAConfig:
         return self.n_vision + self.max_text_tokens + 2
 
     @property
+    def chunk_shape(self) -> tuple[int, int]:
+        """An action chunk's shape ``(H + 1, A)``."""
+        return (self.chunk_len, self.action_dim)
+
+    @property
     def head_dim(self) -> int:
         """Backbone attention head size."""
         return self.d_model // self.n_heads

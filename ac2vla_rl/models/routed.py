@@ -817,7 +817,7 @@ class RoutedVLA(nn.Module):
             return shift_chunk(chunk, lag)
         # "stored": the chunk decoded with the cached z, advanced; the head runs on misses only
         chunk = shift_chunk(look.chunk, lag).to(z.dtype)
-        flops[hit] -= head_flops(self.config, 1, ddim_steps)
+        flops -= hit.to(flops.dtype) * head_flops(self.config, 1, ddim_steps)  # no host sync
         if miss.numel():
             chunk[miss] = t.sample_actions(z[miss], generator=generator, steps=ddim_steps).to(
                 chunk.dtype

@@ -222,7 +222,7 @@ class RoutedVLAPolicy(VLAPolicyBase):
         if self.model.axes:
             self.in_keys += list(CONTEXT_KEYS)
         self._cache_layout = cache_layout(
-            self.model.cache_slots, self.config.d_model, self._chunk_shape
+            self.model.cache_slots, self.config.d_model, self.config.chunk_shape
         )
         if self.needs_cache:
             self.in_keys += [(CACHE, k) for k in self._cache_layout]
@@ -312,12 +312,8 @@ class RoutedVLAPolicy(VLAPolicyBase):
         return CognitionCacheTransform(
             slots=self.model.cache_slots,
             feature_dim=self.config.d_model,
-            chunk_shape=self._chunk_shape,
+            chunk_shape=self.config.chunk_shape,
         )
-
-    @property
-    def _chunk_shape(self) -> tuple[int, int]:
-        return (self.config.chunk_len, self.config.action_dim)
 
     @property
     def routing(self) -> RoutingConfig:
@@ -351,7 +347,7 @@ class RoutedVLAPolicy(VLAPolicyBase):
     def _read_cache(self, tensordict: TensorDictBase) -> CacheState:
         hint = (
             f"add CognitionCacheTransform(slots={self.model.cache_slots}, "
-            f"feature_dim={self.config.d_model}, chunk_shape={self._chunk_shape}) to the env "
+            f"feature_dim={self.config.d_model}, chunk_shape={self.config.chunk_shape}) to the env "
             "(policy.cache_transform())"
         )
         return CacheState(
