@@ -26,6 +26,7 @@ __all__ = [
     "LAYER_PROBS",
     "POLICY_MS",
     "P_CACHE",
+    "P_FULL",
     "ROUTE_KEYS",
     "TOKEN_MASK",
     "TOKEN_SCORES",
@@ -40,6 +41,8 @@ P_CACHE = ("gates", "cache")
 TOKEN_SCORES = ("gates", "tokens")
 LAYER_PROBS = ("gates", "layers")
 GATE_KEYS = (P_CACHE, TOKEN_SCORES, LAYER_PROBS)
+#: the token budget gate's p_full [1], written only by a router with that head (not in GATE_KEYS)
+P_FULL = ("gates", "full")
 
 #: route outputs: the decisions (bool) and the step's counted FLOPs
 CACHE_REQUEST = ("route", "cache_request")

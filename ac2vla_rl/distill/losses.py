@@ -8,7 +8,9 @@
 - ``L_reg``: the token keep-ratio budget (:func:`token_budget_loss`), the executed-layer budget
   (:func:`layer_budget_loss`) and the supervision of the reuse gate (:func:`reuse_gate_loss`,
   labels from :func:`reuse_labels`);
-- ``L_temp``: gate changes between consecutive steps (:func:`temporal_loss`).
+- ``L_temp``: gate changes between consecutive steps (:func:`temporal_loss`);
+- an addition to the paper, for a router with the token budget gate: its supervision
+  (:func:`budget_gate_loss`, labels from :func:`budget_labels`), weighted ``lambda_full``.
 
 :func:`total_loss` weighs them with one :class:`LossWeights`. Every term is a mean over samples
 of a per-sample value, so a batch split across processes (DDP) averages to the same loss.
@@ -32,6 +34,8 @@ import torch.nn.functional as F
 __all__ = [
     "LossWeights",
     "action_distill_loss",
+    "budget_gate_loss",
+    "budget_labels",
     "feature_distill_loss",
     "gripper_change_weights",
     "layer_budget_loss",
@@ -61,6 +65,10 @@ class LossWeights:
     )
     #: temporal smoothing of the gates
     lambda_temp: float = field(default=0.1, metadata={"help": "weight of the temporal smoothing"})
+    #: supervision of the token budget gate (binary cross-entropy; a router with that head)
+    lambda_full: float = field(
+        default=0.1, metadata={"help": "weight of the token budget gate's supervision"}
+    )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -157,6 +165,36 @@ def reuse_gate_loss(p_cache: torch.Tensor, good: torch.Tensor) -> torch.Tensor:
     return F.binary_cross_entropy(p_cache.clamp(1e-6, 1 - 1e-6), good.detach().to(p_cache.dtype))
 
 
+def budget_labels(
+    z_pruned: torch.Tensor, z_teacher: torch.Tensor, tolerance: float
+) -> torch.Tensor:
+    """The token budget gate's labels (an addition to the paper's ``L_reg``): 1.0 where the
+    feature of the pruned step, ``z_pruned`` ``[B, d]`` (the hard top-k student), is farther
+    from the dense teacher's ``z`` on the same frame than ``tolerance`` in relative squared
+    error (:func:`feature_distill_loss`'s distance), so that step should keep every token;
+    ``[B, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.distill.losses import budget_labels
+        >>> z = torch.ones(2, 4)
+        >>> budget_labels(z + torch.tensor([[0.1], [0.5]]), z, 0.02).tolist()
+        [[0.0], [1.0]]
+    """
+    z_teacher = z_teacher.detach()
+    err = (z_pruned.detach() - z_teacher).pow(2).sum(-1)
+    err = err / z_teacher.pow(2).sum(-1).clamp_min(1e-12)
+    return (err > tolerance).to(z_teacher.dtype)[:, None]
+
+
+def budget_gate_loss(p_full: torch.Tensor, needs_full: torch.Tensor) -> torch.Tensor:
+    """The token budget gate's supervision: binary cross-entropy of ``p_full`` ``[B, 1]``
+    against :func:`budget_labels` ``[B, 1]``."""
+    return F.binary_cross_entropy(
+        p_full.clamp(1e-6, 1 - 1e-6), needs_full.detach().to(p_full.dtype)
+    )
+
+
 def temporal_loss(
     gates: dict[str, torch.Tensor | None], previous: dict[str, torch.Tensor | None]
 ) -> torch.Tensor:
@@ -177,7 +215,8 @@ def temporal_loss(
 
 def total_loss(terms: dict[str, torch.Tensor], weights: LossWeights) -> torch.Tensor:
     """Eq. loss_total: ``sum_k lambda_k L_k`` over the terms present (``"eps"``, ``"z"``,
-    ``"tokens"``, ``"layers"``, ``"reuse"``, ``"temp"``; weights ``LossWeights.lambda_<name>``)."""
+    ``"tokens"``, ``"layers"``, ``"reuse"``, ``"temp"``, ``"full"``; weights
+    ``LossWeights.lambda_<name>``)."""
     w = {k.removeprefix("lambda_"): v for k, v in weights.to_dict().items()}
     unknown = sorted(set(terms) - set(w))
     if unknown:

@@ -162,12 +162,13 @@ def relaxed_layer_alpha(
 class StudentOut(NamedTuple):
     """The student's training forward: ``z`` ``[B, d]`` and the router's gates (``p_cache``
     ``[B, 1]``, ``token_scores`` ``[B, N_v]``, ``layer_probs`` ``[B, L]``; None for an axis that
-    is off)."""
+    is off), and the token budget gate's ``p_full`` ``[B, 1]`` (None without that head)."""
 
     z: torch.Tensor
     p_cache: torch.Tensor | None
     token_scores: torch.Tensor | None
     layer_probs: torch.Tensor | None
+    p_full: torch.Tensor | None = None
 
 
 def student_forward(
@@ -214,4 +215,4 @@ def student_forward(
         if out.token_scores is not None:
             weights = relaxed_token_weights(out.token_scores, routed.routing, token_relaxation)
         z = keyweighted_z(t, V, E, text_mask, proprio, weights, alpha, routed.routing.prune_after)
-    return StudentOut(z, out.p_cache, out.token_scores, out.layer_probs)
+    return StudentOut(z, out.p_cache, out.token_scores, out.layer_probs, out.p_full)

@@ -57,6 +57,8 @@ from ac2vla_rl.distill.gather import (
 from ac2vla_rl.distill.losses import (
     LossWeights,
     action_distill_loss,
+    budget_gate_loss,
+    budget_labels,
     feature_distill_loss,
     gripper_change_weights,
     layer_budget_loss,
@@ -73,7 +75,17 @@ from ac2vla_rl.models.router import RouterConfig
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy.routed import RoutedVLAPolicy
 
-__all__ = ["DistillOptions", "DistillResult", "distill", "train_step"]
+__all__ = [
+    "TRAIN_ONLY",
+    "DistillOptions",
+    "DistillResult",
+    "distill",
+    "train_step",
+    "trained_parameters",
+]
+
+#: which router parameters a run trains (``DistillOptions.train_only``)
+TRAIN_ONLY = ("all", "budget")
 
 
 @dataclass
@@ -119,6 +131,27 @@ class DistillOptions:
         metadata={
             "help": "reuse is good when the cached z moves the teacher's chunk by less than "
             "this (mean absolute action difference)"
+        },
+    )
+    budget_gate: bool = field(
+        default=False,
+        metadata={
+            "help": "give the router the token budget gate (a new router, or the initial one "
+            "when it has none) and supervise it (lambda_full, budget_tolerance)"
+        },
+    )
+    budget_tolerance: float = field(
+        default=0.02,
+        metadata={
+            "help": "token budget gate: a frame needs every token when its pruned z is farther "
+            "than this from the teacher's (relative squared error)"
+        },
+    )
+    train_only: str = field(
+        default="all",
+        metadata={
+            "help": "router parameters trained: all, or budget (the token budget gate's head "
+            "alone; the other gates stay as they are)"
         },
     )
     gripper_weight: float = field(
@@ -194,6 +227,12 @@ class DistillOptions:
             raise ValueError("final_beta must be in [0, 1] and layer_run_fraction in (0, 1]")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
+        if self.train_only not in TRAIN_ONLY:
+            raise ValueError(f"train_only {self.train_only!r}; accepted: {', '.join(TRAIN_ONLY)}")
+        if self.train_only == "budget" and not self.budget_gate:
+            raise ValueError("train_only 'budget' needs budget_gate (the head it trains)")
+        if self.budget_tolerance <= 0:
+            raise ValueError(f"budget_tolerance must be > 0, got {self.budget_tolerance}")
         if not self.routing.uses_router:
             raise ValueError(
                 f"method {self.routing.method!r} has no router to distil; use ac2 or visual-only"
@@ -260,18 +299,41 @@ def make_student(opts: DistillOptions) -> RoutedVLAPolicy:
     """The routed student over the frozen teacher, with a new router (or ``init_router``), its
     cache key rekeyed to ``hash_bits`` / ``delta_max_norm`` when given."""
     overrides = opts.routing.to_dict()
+    if opts.budget_gate:  # the initial router may not have the head yet: added below
+        overrides["tau_full"] = 1.0
     if opts.init_router is not None:
         policy = RoutedVLAPolicy.from_checkpoint(
             opts.teacher, opts.init_router, device=opts.device, seed=opts.seed, **overrides
         )
     else:
         torch.manual_seed(opts.seed)
-        rc = RouterConfig(hidden=opts.hidden, position_bias=opts.position_bias)
+        rc = RouterConfig(
+            hidden=opts.hidden, position_bias=opts.position_bias, budget_gate=opts.budget_gate
+        )
         policy = RoutedVLAPolicy.from_checkpoint(
             opts.teacher, None, device=opts.device, seed=opts.seed, router_config=rc, **overrides
         )
     policy.model.rekey(hash_bits=opts.hash_bits, delta_max_norm=opts.delta_max_norm)
+    if opts.budget_gate:
+        model = policy.model
+        model.router.add_budget_gate()
+        model.router_config = model.router.config
+        model.routing = model.routing.replace(tau_full=opts.routing.tau_full)
+        model._check(model.routing, model.config)
     return policy
+
+
+def trained_parameters(router: torch.nn.Module, train_only: str) -> list[torch.nn.Parameter]:
+    """The router parameters a run trains (``DistillOptions.train_only``): all of them, or the
+    token budget gate's head alone (then the others are frozen: ``requires_grad`` False)."""
+    if train_only == "all":
+        return list(router.parameters())
+    if router.budget_head is None:
+        raise ValueError("train_only 'budget' needs a router with the token budget gate")
+    keep = set(map(id, router.budget_head.parameters()))
+    for p in router.parameters():
+        p.requires_grad_(id(p) in keep)
+    return list(router.budget_head.parameters())
 
 
 def _teacher_chunks(
@@ -292,8 +354,10 @@ def train_step(
     """The loss of one batch of ``pairs`` ``[P, 2]`` (frames ``t - 1`` and ``t`` of one episode):
     ``L = L_distill + L_reg + L_temp`` over both frames of each pair. ``generator`` draws the
     noisy chunks (on the whole batch, before ``shard`` selects this process's pairs). Returns
-    the loss and its terms (floats)."""
+    the loss and its terms (floats). A term whose weight is 0 is not computed (so a run that
+    trains the token budget gate alone skips the teacher's chunks)."""
     routed, teacher = policy.model, policy.vla
+    weights = opts.weights
     cfg, r, dev = policy.config, policy.routing, policy.device
     p = pairs.shape[0]
     n_draw = opts.noise_draws
@@ -313,9 +377,13 @@ def train_step(
     z_tea = frames[Z_TEACHER].float()
     # the teacher's chunks from each frame's z, with the pair's shared DDIM noise
     shared = ddim_noise[:, :1].expand(-1, 2, -1, -1).reshape(2 * p, cfg.chunk_len, -1).to(dev)
-    chunks = _teacher_chunks(teacher, z_tea, shared, policy.ddim_steps).reshape(
-        p, 2, *shared.shape[1:]
-    )
+    use_eps = weights.lambda_eps != 0
+    use_reuse = weights.lambda_reuse != 0 and "cache" in routed.axes
+    chunks = None
+    if use_eps or use_reuse or opts.gripper_weight > 0:
+        chunks = _teacher_chunks(teacher, z_tea, shared, policy.ddim_steps).reshape(
+            p, 2, *shared.shape[1:]
+        )
     out = student_forward(
         routed,
         frames["pixels"],
@@ -327,35 +395,33 @@ def train_step(
         token_relaxation=opts.token_relaxation,
         layer_relaxation=opts.layer_relaxation,
     )
-    # action distillation on shared noisy chunks x_t (the teacher's own chunk, noised at t)
-    head = teacher.head
-    ab = head.alphas_cumprod[t.reshape(-1).to(dev)][:, None, None]
-    clean = chunks.reshape(2 * p, 1, cfg.chunk_len, -1).expand(-1, n_draw, -1, -1)
-    clean = clean.reshape(-1, cfg.chunk_len, cfg.action_dim)
-    x_t = ab.sqrt() * clean + (1 - ab).sqrt() * eps_noise.reshape(clean.shape).to(dev)
-    t_flat = t.reshape(-1).to(dev)
-    z_stu_rep = out.z.repeat_interleave(n_draw, dim=0)
-    with torch.no_grad():
-        eps_tea = head.net(x_t, t_flat, z_tea.repeat_interleave(n_draw, dim=0))
-    eps_stu = head.net(x_t, t_flat, z_stu_rep)
     w = None
     if opts.gripper_weight > 0:
         prev = frames["prev_action"].float()
         w = gripper_change_weights(
             chunks.reshape(2 * p, *chunks.shape[2:]), prev, opts.gripper_weight
         )
-    terms = {
-        "eps": action_distill_loss(
+    terms = {"z": feature_distill_loss(out.z, z_tea, w)}
+    if use_eps:
+        # action distillation on shared noisy chunks x_t (the teacher's own chunk, noised at t)
+        head = teacher.head
+        ab = head.alphas_cumprod[t.reshape(-1).to(dev)][:, None, None]
+        clean = chunks.reshape(2 * p, 1, cfg.chunk_len, -1).expand(-1, n_draw, -1, -1)
+        clean = clean.reshape(-1, cfg.chunk_len, cfg.action_dim)
+        x_t = ab.sqrt() * clean + (1 - ab).sqrt() * eps_noise.reshape(clean.shape).to(dev)
+        t_flat = t.reshape(-1).to(dev)
+        z_stu_rep = out.z.repeat_interleave(n_draw, dim=0)
+        with torch.no_grad():
+            eps_tea = head.net(x_t, t_flat, z_tea.repeat_interleave(n_draw, dim=0))
+        eps_stu = head.net(x_t, t_flat, z_stu_rep)
+        terms["eps"] = action_distill_loss(
             eps_stu, eps_tea, None if w is None else w.repeat_interleave(n_draw)
-        ),
-        "z": feature_distill_loss(out.z, z_tea, w),
-    }
-    axes = routed.axes
+        )
     if out.token_scores is not None:
         terms["tokens"] = token_budget_loss(out.token_scores, float(_keep_share(r, cfg)))
     if out.layer_probs is not None:
         terms["layers"] = layer_budget_loss(out.layer_probs, opts.layer_run_fraction)
-    if out.p_cache is not None and "cache" in axes:
+    if out.p_cache is not None and use_reuse:
         # frame t's reuse label: where its key was in the student's cache, the cached feature
         # it would reuse (however old); elsewhere the previous frame's fresh feature (what a
         # reuse written one step before would give)
@@ -367,6 +433,9 @@ def train_step(
         )
         good = reuse_labels(chunk_reused, chunks[:, 1], opts.reuse_tolerance)
         terms["reuse"] = reuse_gate_loss(out.p_cache.reshape(p, 2, 1)[:, 1], good)
+    if out.p_full is not None:
+        needs_full = budget_labels(out.z, z_tea, opts.budget_tolerance)
+        terms["full"] = budget_gate_loss(out.p_full, needs_full)
     gates = {"cache": out.p_cache, "tokens": out.token_scores, "layers": out.layer_probs}
     gates = {k: v for k, v in gates.items() if v is not None}
     if gates:
@@ -376,6 +445,9 @@ def train_step(
     loss = total_loss(terms, opts.weights)
     stats = {k: float(v.detach()) for k, v in terms.items()}
     stats["loss"] = float(loss.detach())
+    if "full" in terms:
+        stats["needs_full"] = float(needs_full.mean())
+        stats["asks_full"] = float((out.p_full >= 0.5).float().mean())
     if "reuse" in terms:
         stats["good_reuse"] = float(good.mean())
         stats["available"] = float(available.float().mean())
@@ -451,7 +523,8 @@ def distill(opts: DistillOptions) -> DistillResult:
     policy = make_student(opts)
     router = policy.model.router
     router.train()
-    optimizer = torch.optim.AdamW(router.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    params = trained_parameters(router, opts.train_only)
+    optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     step, rounds_trained, history = 0, 0, []
     if ckpt_path.is_file():
         saved = load_checkpoint(ckpt_path, "distill_trainer")
@@ -513,7 +586,7 @@ def distill(opts: DistillOptions) -> DistillResult:
             if world > 1:
                 _average_gradients(router, world)
             if opts.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(router.parameters(), opts.grad_clip)
+                torch.nn.utils.clip_grad_norm_(params, opts.grad_clip)
             optimizer.step()
             step += 1
             stats.update(

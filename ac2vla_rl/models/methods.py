@@ -65,12 +65,14 @@ __all__ = [
 class Gates(NamedTuple):
     """A step's gates (``B`` samples): ``p_cache`` ``[B, 1]``, ``token_scores`` ``[B, N_v]``,
     ``layer_probs`` ``[B, L]``; None where the method has no such gate. ``cue`` ``[B, C]`` is
-    the cache cue the router read (None without a router)."""
+    the cache cue the router read (None without a router). ``p_full`` ``[B, 1]``: the token
+    budget gate's probability (None without that head)."""
 
     p_cache: torch.Tensor | None = None
     token_scores: torch.Tensor | None = None
     layer_probs: torch.Tensor | None = None
     cue: torch.Tensor | None = None
+    p_full: torch.Tensor | None = None
 
 
 class BackboneOut(NamedTuple):
@@ -173,7 +175,7 @@ class RouterGates(GateSource):
                 lookup.hit,
             )
         out = routed.route(V, E, text_mask, prev_action, step_count, cue)
-        return Gates(out.p_cache, out.token_scores, out.layer_probs, cue)
+        return Gates(out.p_cache, out.token_scores, out.layer_probs, cue, out.p_full)
 
     def token_mask(self, routed, scores):
         return topk_mask(scores, routed.routing.keep_ratio)

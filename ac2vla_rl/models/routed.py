@@ -84,7 +84,12 @@ from ac2vla_rl.models.flops import (
 )
 from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.methods import Gates, gate_source
-from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, RouterOutput
+from ac2vla_rl.models.router import (
+    ActionPriorRouter,
+    RouterConfig,
+    RouterOutput,
+    token_budget_gate,
+)
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.stage_timer import StageTimer
 from ac2vla_rl.models.vla import DenseVLA
@@ -121,7 +126,7 @@ class RoutedStep(NamedTuple):
     router; distillation stores it as the router's input); ``available`` bool ``[B, 1]`` (the
     step's key was in the cache, requested or not) and ``cached_z`` ``[B, d]`` (that entry's
     feature, zeros elsewhere), None when the cache axis is off (distillation labels reuse with
-    them).
+    them). ``p_full`` ``[B, 1]``: the token budget gate's probability (None without that head).
     """
 
     chunk: torch.Tensor
@@ -138,6 +143,7 @@ class RoutedStep(NamedTuple):
     cue: torch.Tensor | None = None
     available: torch.Tensor | None = None
     cached_z: torch.Tensor | None = None
+    p_full: torch.Tensor | None = None
 
     @classmethod
     def dense(
@@ -207,6 +213,11 @@ class RoutedVLA(nn.Module):
                 router = ActionPriorRouter(cfg, rc)
             if routing.method == "visual-only" and router.config.action_context:
                 raise ValueError("method 'visual-only' needs a router with action_context=False")
+            if routing.tau_full < 1.0 and not router.config.budget_gate:
+                raise ValueError(
+                    f"tau_full {routing.tau_full} needs a router with a token budget gate "
+                    "(RouterConfig(budget_gate=True)); this router has none: use tau_full 1.0"
+                )
         else:
             router = None
         self.router = router
@@ -255,6 +266,11 @@ class RoutedVLA(nn.Module):
             raise ValueError(
                 f"hit_chunk {routing.hit_chunk!r} needs a cache_max_age: without one a hit "
                 "refreshes its entry's age, so the steps since its z was computed are not known"
+            )
+        if routing.tau_full < 1.0 and routing.prune_after > 0:
+            raise ValueError(
+                f"tau_full {routing.tau_full} (the token budget gate) needs prune_after 0, got "
+                f"{routing.prune_after}: late pruning keeps the same count in every sample"
             )
 
     @property
@@ -553,7 +569,18 @@ class RoutedVLA(nn.Module):
         layer_mask = torch.ones(b, L, dtype=torch.bool, device=dev)
         z = torch.zeros(b, cfg.d_model, device=dev, dtype=V.dtype)
         miss = (~hit).nonzero().reshape(-1)
+        # the token budget gate: the missed samples that keep every vision token
+        full = None
+        keep = self.routing.keep_ratio
+        if gates is not None and gates.p_full is not None and "tokens" in axes:
+            full = token_budget_gate(gates.p_full[miss], self.routing.tau_full)
         fused = fast is not None and self._fusable(token_scores)
+        if fused and full is not None and miss.numel():
+            n_full = int(full.sum())
+            if n_full == miss.numel():
+                keep = 1.0
+            elif n_full:
+                fused = False  # different counts per sample: the per-block path pads them
         if miss.numel() and fused:  # lines 12-16 as one compiled graph (see _fused_backbone)
             m = miss.numel()
             lmask = None
@@ -572,6 +599,7 @@ class RoutedVLA(nn.Module):
                 sub(proprio),
                 sub(token_scores),
                 lmask,
+                keep,
             )
             if out is None:
                 fused = False
@@ -594,6 +622,8 @@ class RoutedVLA(nn.Module):
                 tmask = source.token_mask(
                     self, None if token_scores is None else token_scores[miss]
                 )
+                if full is not None and tmask is not None:
+                    tmask = tmask | full[:, None]
             if "layers" in axes:
                 probs = gates.layer_probs
                 lmask = source.layer_mask(
@@ -673,6 +703,7 @@ class RoutedVLA(nn.Module):
             cue=None if gates is None else gates.cue,
             available=None if look is None else look.hit[:, None],
             cached_z=None if look is None else look.z,
+            p_full=None if gates is None else gates.p_full,
         )
         if timer is not None:
             timer.lap("output")
@@ -714,10 +745,11 @@ class RoutedVLA(nn.Module):
         proprio: torch.Tensor,
         token_scores: torch.Tensor,
         layer_mask: torch.Tensor | None,
+        keep: float | int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """Lines 12-16 for the samples that run the backbone, through one compiled graph per
-        sub-batch bucket, kept count, instruction length and set of executed layers
-        (:func:`_fused_z`). Returns ``z``, the keep mask and the backbone FLOPs, or None when the
+        sub-batch bucket, kept count (``keep``: the routing's ``keep_ratio`` when None),
+        instruction length and set of executed layers (:func:`_fused_z`). Returns ``z``, the keep mask and the backbone FLOPs, or None when the
         samples execute different layer sets, or a set beyond the first
         :data:`FUSED_LAYER_SETS` this model fused (then the per-block path runs them)."""
         L = self.config.n_layers
@@ -750,8 +782,9 @@ class RoutedVLA(nn.Module):
             if bool(text_mask.all()):
                 text_mask = None
         tail = tail.expand(V.shape[0], -1)
+        keep = self.routing.keep_ratio if keep is None else keep
         z, mask, n_tok = fast.call(
-            ("fused", layers),
+            ("fused", layers, keep),
             _fused_z,
             V.shape[0],
             self,
@@ -762,6 +795,7 @@ class RoutedVLA(nn.Module):
             token_scores,
             tail,
             layers,
+            keep,
             state=self._graph_state(),
         )
         return z, mask, gated_backbone_flops(self.config, n_tok, len(layers))
@@ -904,6 +938,7 @@ def _fused_z(
     token_scores: torch.Tensor,
     tail_positions: torch.Tensor,
     layers: tuple[int, ...],
+    keep: float | int | None = None,
 ):
     """Lines 12-16 of a step as one function, free of host synchronisation (what the compiled
     path runs as one graph): ``TopKMask`` on the token scores, ``Compact`` (the kept tokens in
@@ -912,10 +947,14 @@ def _fused_z(
     computation as :meth:`RoutedVLA.backbone_z` on :func:`topk_mask`'s mask; ``text_mask`` has
     no slot that every sample pads (``assemble``'s trimming, done by the caller), or is None;
     ``tail_positions`` ``[B, n_text + 2]`` are the RoPE positions of the text, proprio and
-    cognition tokens (eq. rope_text, with the trimmed slots' positions removed). Returns ``z``, the keep mask ``[B, N_v]`` and the tokens in the sequence ``[B]``."""
+    cognition tokens (eq. rope_text, with the trimmed slots' positions removed); ``keep`` the
+    kept share or count (None: the routing's ``keep_ratio``; 1.0 on the steps the token budget
+    gate gives every token). Returns ``z``, the keep mask ``[B, N_v]`` and the tokens in the
+    sequence ``[B]``."""
     t, cfg = routed.teacher, routed.config
     b, n_v, d = V.shape
-    kept, index, mask = compact_topk(V, token_scores, routed.routing.keep_ratio)
+    keep = routed.routing.keep_ratio if keep is None else keep
+    kept, index, mask = compact_topk(V, token_scores, keep)
     k = index.shape[1]
     positions = torch.cat((index + 1, tail_positions), dim=1)  # eqs. rope_patch, rope_text
     tokens = torch.cat((kept, E, t.embed_proprio(proprio), t.cognition.expand(b, 1, d)), dim=1)

@@ -14,6 +14,13 @@ One function per equation:
   :func:`cache_gate` (eq. cache_gate), :func:`token_keep_scores` (eq. tok_score) and
   :func:`layer_gates` (eq. lay_gate).
 
+An addition to the paper, off unless ``RouterConfig(budget_gate=True)``: a fourth head,
+:func:`full_budget_probability`, ``p_full = sigmoid(w_f^T c + b_f)``, the probability that this
+step needs every vision token (distillation supervises it with the frames whose pruned feature
+is far from the teacher's, :func:`~ac2vla_rl.distill.losses.budget_labels`), and
+:func:`token_budget_gate`, the step's choice: a missed step keeps every token when
+``p_full >= tau_full`` (``RoutingConfig.tau_full``), else the ``keep_ratio`` top-k.
+
 Examples:
     >>> import torch
     >>> from ac2vla_rl.models import VLAConfig
@@ -47,12 +54,14 @@ __all__ = [
     "RouterOutput",
     "cache_cue",
     "cache_gate",
+    "full_budget_probability",
     "geometric_prior",
     "layer_gates",
     "pool_text",
     "pool_vision",
     "spread_order",
     "step_embedding",
+    "token_budget_gate",
     "token_keep_scores",
 ]
 
@@ -100,6 +109,11 @@ class RouterConfig:
     position_bias: bool = False
     #: the initial b_i run linearly from +scale (first in the spread order) to -scale (last)
     position_bias_scale: float = 2.0
+    #: a fourth head, the token budget gate's ``p_full`` (an addition to the paper; used when
+    #: ``RoutingConfig.tau_full < 1``); False for the routers before it
+    budget_gate: bool = False
+    #: initial bias of the budget head: sigmoid(-4) = 0.02, no step asks for every token at first
+    budget_bias_init: float = -4.0
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -113,12 +127,15 @@ class RouterConfig:
 
 class RouterOutput(NamedTuple):
     """The router's gates: ``p_cache`` ``[B, 1]``, ``token_scores`` ``[B, N_v]`` (None when not
-    asked for), ``layer_probs`` ``[B, L]`` (None when not asked for), and ``c`` ``[B, hidden]``."""
+    asked for), ``layer_probs`` ``[B, L]`` (None when not asked for), ``c`` ``[B, hidden]``, and
+    ``p_full`` ``[B, 1]`` (the token budget gate's probability; None without that head or when
+    the token head is not asked for)."""
 
     p_cache: torch.Tensor | None
     token_scores: torch.Tensor | None
     layer_probs: torch.Tensor | None
     c: torch.Tensor
+    p_full: torch.Tensor | None = None
 
 
 def pool_vision(tokens: torch.Tensor) -> torch.Tensor:
@@ -237,6 +254,30 @@ def spread_order(grid: int) -> torch.Tensor:
     return torch.tensor(order)
 
 
+def full_budget_probability(logit: torch.Tensor) -> torch.Tensor:
+    """The token budget gate's ``p_full = sigmoid(w_f^T c + b_f)`` ``[B, 1]`` from its logit: the
+    probability that this step needs every vision token (an addition to the paper)."""
+    return torch.sigmoid(logit)
+
+
+def token_budget_gate(p_full: torch.Tensor, tau_full: float) -> torch.Tensor:
+    """The token budget gate's decision, bool ``[B]``: True where a step keeps every vision
+    token (``p_full >= tau_full``; ``tau_full = 1.0`` never), else it keeps the ``keep_ratio``
+    top-k of its scores.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.router import token_budget_gate
+        >>> token_budget_gate(torch.tensor([[0.9], [0.2]]), 0.5).tolist()
+        [True, False]
+        >>> token_budget_gate(torch.tensor([[1.0]]), 1.0).tolist()
+        [False]
+    """
+    if tau_full >= 1.0:
+        return torch.zeros(p_full.shape[0], dtype=torch.bool, device=p_full.device)
+    return p_full.reshape(-1) >= tau_full
+
+
 def layer_gates(logits: torch.Tensor) -> torch.Tensor:
     """Eq. lay_gate: ``p_lay = sigmoid(W_l c + b_l)``, ``[B, L]``."""
     return torch.sigmoid(logits)
@@ -290,6 +331,7 @@ class ActionPriorRouter(nn.Module):
         self.token_c = nn.Linear(r, r, bias=False)  # W_c
         self.prior_weight = nn.Parameter(torch.tensor(float(cfg.prior_weight_init)))
         self.layer_head = nn.Linear(r, vla_config.n_layers)
+        self.budget_head = nn.Linear(r, 1) if cfg.budget_gate else None
         self.register_buffer("prior", geometric_prior(vla_config.grid), persistent=False)
         self.position_logits = None
         if cfg.position_bias:
@@ -303,6 +345,23 @@ class ActionPriorRouter(nn.Module):
             self.cache_head.bias.fill_(cfg.cache_bias_init)
             self.layer_head.weight.mul_(0.1)
             self.layer_head.bias.fill_(cfg.layer_bias_init)
+            if self.budget_head is not None:
+                self.budget_head.weight.mul_(0.1)
+                self.budget_head.bias.fill_(cfg.budget_bias_init)
+
+    def add_budget_gate(self) -> None:
+        """Give a router built without it the token budget gate's head (``budget_gate``), at
+        its initial bias (no step asks for every token), leaving the other weights as they
+        are; a no-op when the router has one."""
+        if self.budget_head is not None:
+            return
+        cfg = RouterConfig.from_dict({**self.config.to_dict(), "budget_gate": True})
+        p = next(self.parameters())
+        head = nn.Linear(cfg.hidden, 1).to(device=p.device, dtype=p.dtype)
+        with torch.no_grad():
+            head.weight.mul_(0.1)
+            head.bias.fill_(cfg.budget_bias_init)
+        self.config, self.budget_head = cfg, head
 
     def condition(
         self,
@@ -340,7 +399,7 @@ class ActionPriorRouter(nn.Module):
     ) -> RouterOutput:
         c = self.condition(V, E, text_mask, prev_action, step, cue)
         p_cache = cache_gate(self.cache_head(c), self.config.t_cache) if cache else None
-        scores = None
+        scores = p_full = None
         if tokens:
             c_proj = self.token_c(c) / math.sqrt(self.config.hidden)
             scores = token_keep_scores(
@@ -350,8 +409,10 @@ class ActionPriorRouter(nn.Module):
                 self.prior_weight,
                 self.position_logits,
             )
+            if self.budget_head is not None:
+                p_full = full_budget_probability(self.budget_head(c))
         probs = layer_gates(self.layer_head(c)) if layers else None
-        return RouterOutput(p_cache, scores, probs, c)
+        return RouterOutput(p_cache, scores, probs, c, p_full)
 
     def flops(
         self,
@@ -375,4 +436,5 @@ class ActionPriorRouter(nn.Module):
         total += 2 * r * vc.n_layers if layers else 0  # layer head
         if tokens:
             total += 2 * n * d * r + 2 * r * r + 2 * n * r  # W_v V, W_c c, the dot products
+            total += 2 * r if cfg.budget_gate else 0  # the budget head
         return total

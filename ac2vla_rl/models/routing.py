@@ -156,6 +156,18 @@ class RoutingConfig:
         default=0,
         metadata={"help": "backbone layers that run on all vision tokens before the pruning"},
     )
+    #: the token budget gate (an addition to the paper; needs a router built with
+    #: ``RouterConfig(budget_gate=True)``): a step that runs the backbone keeps every vision
+    #: token when the router's ``p_full >= tau_full``, and ``keep_ratio`` of them otherwise
+    #: (:func:`~ac2vla_rl.models.router.token_budget_gate`). 1.0: never (the paper's fixed
+    #: ratio), so ``keep_ratio`` is the least share a step keeps
+    tau_full: float = field(
+        default=1.0,
+        metadata={
+            "help": "token budget gate: a missed step keeps every vision token when the "
+            "router's p_full >= tau_full (1.0: never)"
+        },
+    )
     #: cache slots K per env (the env's CognitionCacheTransform(slots=K))
     cache_slots: int = field(default=4, metadata={"help": "cognition-cache slots per env"})
     #: fastv-style: full layers before ranking the vision tokens
@@ -200,6 +212,8 @@ class RoutingConfig:
             raise ValueError(
                 f"unknown hit_chunk {self.hit_chunk!r}; accepted: {', '.join(HIT_CHUNKS)}"
             )
+        if not 0.0 <= self.tau_full <= 1.0:
+            raise ValueError(f"tau_full must be in [0, 1] (1.0: never), got {self.tau_full}")
         if self.prune_after < 0:
             raise ValueError(f"prune_after must be >= 0, got {self.prune_after}")
         if self.cache_slots < 1:

@@ -24,6 +24,7 @@ from ac2vla_rl.keys import (
     LAYER_MASK,
     LAYER_PROBS,
     P_CACHE,
+    P_FULL,
     TOKEN_MASK,
     TOKEN_SCORES,
 )
@@ -177,6 +178,8 @@ class VLAPolicyBase(TensorDictModuleBase):
             LAYER_MASK: step.layer_mask,
             FLOPS: step.flops,
         }
+        if step.p_full is not None:
+            values[P_FULL] = step.p_full
         if step.cache is not None:
             for name, value in step.cache._asdict().items():
                 values[("next", CACHE, name)] = value
