@@ -572,7 +572,8 @@ class RoutedVLA(nn.Module):
         # the token budget gate: the missed samples that keep every vision token
         full = None
         keep = self.routing.keep_ratio
-        if gates is not None and gates.p_full is not None and "tokens" in axes:
+        on = gates is not None and gates.p_full is not None and self.routing.tau_full < 1.0
+        if on and "tokens" in axes:  # (tau_full 1.0: off, and no host synchronisation)
             full = token_budget_gate(gates.p_full[miss], self.routing.tau_full)
         fused = fast is not None and self._fusable(token_scores)
         if fused and full is not None and miss.numel():
@@ -749,8 +750,9 @@ class RoutedVLA(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """Lines 12-16 for the samples that run the backbone, through one compiled graph per
         sub-batch bucket, kept count (``keep``: the routing's ``keep_ratio`` when None),
-        instruction length and set of executed layers (:func:`_fused_z`). Returns ``z``, the keep mask and the backbone FLOPs, or None when the
-        samples execute different layer sets, or a set beyond the first
+        instruction length and set of executed layers (:func:`_fused_z`). Returns ``z``, the
+        keep mask and the backbone FLOPs, or None when the samples execute different layer
+        sets, or a set beyond the first
         :data:`FUSED_LAYER_SETS` this model fused (then the per-block path runs them)."""
         L = self.config.n_layers
         if layer_mask is None:

@@ -177,7 +177,8 @@ class RoutedVLAPolicy(VLAPolicyBase):
     "layers")`` ``[*B, L]``, ``("route", "cache_request")``/``("route", "cache_hit")`` bool
     ``[*B, 1]``, ``("route", "token_mask")`` bool ``[*B, N_v]``, ``("route", "layer_mask")``
     bool ``[*B, L]`` (all False on a cache hit: nothing ran), ``("route", "flops")`` ``[*B, 1]``,
-    and ``("next", "cache", ...)``.
+    ``("gates", "full")`` ``[*B, 1]`` (the token budget gate's ``p_full``, only with a router
+    that has it) and ``("next", "cache", ...)``.
 
     Examples:
         >>> import torch
