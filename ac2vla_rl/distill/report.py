@@ -126,7 +126,7 @@ def loss_plot(history: Sequence[Mapping[str, float]], path: str | os.PathLike) -
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     names = [
         k
-        for k in ("loss", "eps", "z", "tokens", "layers", "reuse", "temp")
+        for k in ("loss", "eps", "z", "tokens", "layers", "reuse", "temp", "full")
         if history and k in history[0]
     ]
     steps = [h["step"] for h in history]
