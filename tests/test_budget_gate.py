@@ -9,7 +9,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from ac2vla_rl.distill.gather import CACHE_AVAILABLE, CUE, Z_CACHED, Z_TEACHER
 from ac2vla_rl.distill.losses import LossWeights, budget_gate_loss, budget_labels
 from ac2vla_rl.distill.trainer import DistillOptions, train_step, trained_parameters
 from ac2vla_rl.keys import ACTION_CHUNK, CACHE_HIT, FLOPS, LAYER_MASK, P_FULL, TOKEN_MASK
@@ -139,28 +138,12 @@ def test_budget_labels_and_loss_have_their_hand_computed_values():
     assert loss.item() == pytest.approx(-(math.log(0.8) + math.log(0.9)) / 2)
 
 
-def frames(n: int, cfg: VLAConfig, seed: int = 0) -> TensorDict:
-    g = torch.Generator().manual_seed(seed)
-    return TensorDict(
-        {
-            "pixels": torch.randint(0, 256, (n, 3, 84, 84), generator=g, dtype=torch.uint8),
-            "proprio": torch.randn(n, 9, generator=g),
-            "task_id": torch.randint(0, 4, (n, 1), generator=g),
-            "prev_action": torch.rand(n, 7, generator=g) * 2 - 1,
-            "step_count": torch.arange(n)[:, None],
-            CUE: torch.rand(n, 12, generator=g),
-            Z_TEACHER: torch.randn(n, cfg.d_model, generator=g),
-            CACHE_AVAILABLE: torch.rand(n, 1, generator=g) < 0.5,
-            Z_CACHED: torch.randn(n, cfg.d_model, generator=g),
-            "episode": torch.arange(n) // 4,
-        },
-        [n],
-    )
-
-
 @pytest.mark.parametrize("train_only", ["all", "budget"])
 def test_the_budget_term_trains_the_budget_head_and_train_only_freezes_the_rest(train_only):
-    teacher = tiny_teacher()
+    from tests.test_distill import frames
+    from tests.test_distill import tiny_teacher as distill_teacher
+
+    teacher = distill_teacher()
     policy = RoutedVLAPolicy(teacher, seed=0, router_config=RouterConfig(budget_gate=True))
     router = policy.model.router
     only_full = LossWeights(**{k: float(k == "lambda_full") for k in LossWeights().to_dict()})

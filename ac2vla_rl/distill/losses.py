@@ -108,9 +108,13 @@ def feature_distill_loss(
     backbone's width or on the final LayerNorm's gains. ``sample_weights`` ``[B]``: a
     weighted mean over the samples.
     """
+    return _weighted_mean(_relative_sq_error(z_student, z_teacher), sample_weights)
+
+
+def _relative_sq_error(z: torch.Tensor, z_teacher: torch.Tensor) -> torch.Tensor:
+    """``||z - z_tea||^2 / ||z_tea||^2`` per sample ``[B]`` (the teacher's side detached)."""
     z_teacher = z_teacher.detach()
-    err = (z_student - z_teacher).pow(2).sum(-1)
-    return _weighted_mean(err / z_teacher.pow(2).sum(-1).clamp_min(1e-12), sample_weights)
+    return (z - z_teacher).pow(2).sum(-1) / z_teacher.pow(2).sum(-1).clamp_min(1e-12)
 
 
 def gripper_change_weights(
@@ -181,9 +185,7 @@ def budget_labels(
         >>> budget_labels(z + torch.tensor([[0.1], [0.5]]), z, 0.02).tolist()
         [[0.0], [1.0]]
     """
-    z_teacher = z_teacher.detach()
-    err = (z_pruned.detach() - z_teacher).pow(2).sum(-1)
-    err = err / z_teacher.pow(2).sum(-1).clamp_min(1e-12)
+    err = _relative_sq_error(z_pruned.detach(), z_teacher)
     return (err > tolerance).to(z_teacher.dtype)[:, None]
 
 
