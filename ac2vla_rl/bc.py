@@ -258,6 +258,17 @@ class BCOptions:
         "warm start from this policy or trainer checkpoint: its config and weights, a fresh "
         "optimizer and schedule (ignored when resuming the trainer checkpoint)",
     )
+    token_drop: float = _option(
+        0.0,
+        "share of each batch trained on a random subset of its vision tokens, run as the routed "
+        "policy runs a pruned step (hard compaction, RoPE-aligned positions, proportional "
+        "attention), so the teacher tolerates the router's compaction (0: off)",
+    )
+    token_keep: list[float] = _option(
+        help="range (low high) of the kept share of vision tokens for --token-drop's samples, "
+        "drawn uniformly once per step",
+        default_factory=lambda: [0.3, 0.9],
+    )
     task_weights: list[float] | None = _option(
         None,
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
@@ -364,6 +375,8 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "init_from",
         "task_weights",
         "amp",
+        "token_drop",
+        "token_keep",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -505,6 +518,7 @@ def _train_steps(
 ) -> None:
     """Steps ``state.start .. opts.steps - 1``: log, check and checkpoint as ``opts`` says."""
     model, opt, history = state.model, state.optimizer, state.history
+    _check_token_drop(opts)
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
@@ -530,7 +544,9 @@ def _train_steps(
         for group in opt.param_groups:
             group["lr"] = lr
         with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=opts.amp):
-            loss = model.loss(batch, generator=gen)
+            loss = model.loss(
+                batch, generator=gen, token_drop=opts.token_drop, token_keep=tuple(opts.token_keep)
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if opts.grad_clip > 0:
@@ -556,6 +572,17 @@ def _train_steps(
             bar.update(1)
     if bar is not None:
         bar.close()
+
+
+def _check_token_drop(opts: BCOptions) -> None:
+    """``token_drop`` in [0, 1] and ``token_keep`` a range ``low <= high`` in (0, 1]."""
+    if not 0.0 <= opts.token_drop <= 1.0:
+        raise ValueError(f"token_drop must be in [0, 1], got {opts.token_drop}")
+    keep = list(opts.token_keep)
+    if len(keep) != 2 or not 0.0 < keep[0] <= keep[1] <= 1.0:
+        raise ValueError(
+            f"token_keep must be two shares (low high) with 0 < low <= high <= 1, got {keep}"
+        )
 
 
 def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:

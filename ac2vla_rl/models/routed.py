@@ -67,11 +67,9 @@ from ac2vla_rl.models.compaction import (
     _cell_sizes,
     cell_key_bias,
     cell_sizes,
-    compact,
     compact_hidden,
     compact_topk,
     keep_count,
-    rope_align,
     soft_token_scale,
 )
 from ac2vla_rl.models.flops import (
@@ -404,31 +402,26 @@ class RoutedVLA(nn.Module):
         """Lines 12-16: ``Compact`` and ``RoPEAlign`` (``token_mask``), the layer-gated backbone
         (``layer_mask``); returns ``z`` and the tokens in the sequence per sample ``[B]``."""
         t = self.teacher
-        n_text = E.shape[1]
         if token_mask is not None and self.routing.prune_after > 0:
             return self._late_pruned_z(V, E, text_mask, proprio, token_mask, layer_mask)
         if token_mask is not None:
-            packed = compact(V, token_mask)
-            positions = rope_align(packed.index, packed.n_orig, n_text)
-            tokens, positions, kpm = t.assemble(packed.tokens, E, text_mask, proprio, positions)
-            if packed.valid is not None:
-                pad = torch.ones_like(tokens[..., 0], dtype=torch.bool)
-                pad[:, : packed.valid.shape[1]] = packed.valid
-                kpm = pad if kpm is None else kpm & pad
-        else:
-            tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        attn_mask = kpm
+            return t.compacted_z(
+                V,
+                E,
+                text_mask,
+                proprio,
+                token_mask,
+                layer_mask,
+                cells=self.routing.token_weighting == "cells",
+                blocks=t.inference_blocks(),
+                timer=self.timer,
+            )
+        tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
         timer = self.timer
-        if token_mask is not None and self.routing.token_weighting == "cells":
-            # proportional attention: a kept patch's key counts for its cell of dropped patches
-            bias = torch.zeros(tokens.shape[:2], device=V.device, dtype=tokens.dtype)
-            kept = cell_sizes(token_mask).gather(1, packed.index).to(bias.dtype)
-            bias[:, : kept.shape[1]] = cell_key_bias(kept)
-            attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
         angles = t.backbone.rope(positions, tokens.dtype)
         if timer is not None:
             timer.lap("compaction")
-        h = run_gated_blocks(t.inference_blocks(), tokens, angles, attn_mask, layer_mask)
+        h = run_gated_blocks(t.inference_blocks(), tokens, angles, kpm, layer_mask)
         n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
         if kpm is not None:
             n_tok = kpm.sum(-1)

@@ -25,13 +25,31 @@ from torch import nn
 
 from ac2vla_rl.models.action_head import DiffusionActionHead
 from ac2vla_rl.models.backbone import Backbone
+from ac2vla_rl.models.compaction import cell_key_bias, cell_sizes, compact, rope_align, topk_mask
 from ac2vla_rl.models.compiled import CompiledVLA
 from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.text import TextEmbedder
 from ac2vla_rl.models.vision import VisionEncoder
 
-__all__ = ["DenseVLA", "registered_instructions"]
+__all__ = ["DenseVLA", "random_token_mask", "registered_instructions"]
+
+
+def random_token_mask(
+    batch: int, n_tokens: int, keep: float | int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """A uniformly random keep mask ``[batch, n_tokens]`` bool with ``keep`` (share or count)
+    tokens kept per row (:func:`~ac2vla_rl.models.compaction.topk_mask` on uniform scores):
+    the token-drop training of :meth:`DenseVLA.loss`.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.vla import random_token_mask
+        >>> random_token_mask(2, 10, 0.4, torch.Generator().manual_seed(0)).sum(-1).tolist()
+        [4, 4]
+    """
+    return topk_mask(torch.rand(batch, n_tokens, generator=generator), keep)
 
 
 def registered_instructions(num_tasks: int) -> list[str]:
@@ -218,6 +236,65 @@ class DenseVLA(nn.Module):
             h = block(h, angles, kpm)
         return self.backbone.ln_f(h[:, -1])
 
+    def compacted_z(
+        self,
+        V: torch.Tensor,
+        E: torch.Tensor,
+        mask: torch.Tensor | None,
+        proprio: torch.Tensor,
+        token_mask: torch.Tensor,
+        layer_mask: torch.Tensor | None = None,
+        *,
+        cells: bool = False,
+        blocks: Sequence[Callable[..., torch.Tensor]] | None = None,
+        timer: Any = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The backbone on the kept vision tokens only (Algorithm 1 lines 13-16): ``Compact``
+        (``token_mask`` bool ``[B, N_v]``), ``RoPEAlign``, with ``cells`` the proportional
+        attention bias (:func:`~ac2vla_rl.models.compaction.cell_key_bias`), the layers of
+        ``layer_mask`` ``[B, L]`` (all when None) and the final norm. The pruned tokens are not
+        computed. Returns ``z`` ``[B, d]`` and the tokens in each sample's sequence ``[B]``.
+        The routed policy's missed steps and the teacher's token-drop training
+        (:meth:`loss`'s ``token_drop``) both run it, so they see the same sequences.
+
+        Examples:
+            >>> import torch
+            >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+            >>> cfg = VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2)
+            >>> vla = DenseVLA(cfg)
+            >>> V = torch.randn(1, cfg.n_vision, 32); E, m = vla.embed_text(torch.tensor([[0]]))
+            >>> keep = torch.zeros(1, cfg.n_vision, dtype=torch.bool); keep[0, :40] = True
+            >>> z, n = vla.compacted_z(V, E, m, torch.zeros(1, 9), keep, cells=True)
+            >>> z.shape, n.tolist()[0] < cfg.n_vision
+            (torch.Size([1, 32]), True)
+        """
+        packed = compact(V, token_mask)
+        positions = rope_align(packed.index, packed.n_orig, E.shape[1])
+        tokens, positions, kpm = self.assemble(packed.tokens, E, mask, proprio, positions)
+        if packed.valid is not None:
+            pad = torch.ones_like(tokens[..., 0], dtype=torch.bool)
+            pad[:, : packed.valid.shape[1]] = packed.valid
+            kpm = pad if kpm is None else kpm & pad
+        attn_mask = kpm
+        if cells:
+            # proportional attention: a kept patch's key counts for its cell of dropped patches
+            bias = torch.zeros(tokens.shape[:2], device=V.device, dtype=tokens.dtype)
+            kept = cell_sizes(token_mask).gather(1, packed.index).to(bias.dtype)
+            bias[:, : kept.shape[1]] = cell_key_bias(kept)
+            attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
+        angles = self.backbone.rope(positions, tokens.dtype)
+        if timer is not None:
+            timer.lap("compaction")
+        blocks = self.backbone.blocks if blocks is None else blocks
+        h = run_gated_blocks(blocks, tokens, angles, attn_mask, layer_mask)
+        n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
+        if kpm is not None:
+            n_tok = kpm.sum(-1)
+        z = self.backbone.ln_f(h[:, -1])
+        if timer is not None:
+            timer.lap("gated blocks")
+        return z, n_tok
+
     def forward_z(
         self, pixels: torch.Tensor, proprio: torch.Tensor, task_id: torch.Tensor
     ) -> torch.Tensor:
@@ -256,6 +333,10 @@ class DenseVLA(nn.Module):
         batch: Mapping[str, Any],
         generator: torch.Generator | None = None,
         repeats: int | None = None,
+        *,
+        token_drop: float = 0.0,
+        token_keep: tuple[float, float] = (0.3, 0.9),
+        cells: bool = True,
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -263,8 +344,40 @@ class DenseVLA(nn.Module):
         ``[B, 1]`` and ``action_chunk`` (a TensorDict or a dict). Each backbone pass trains the
         head on ``repeats`` noise draws (``config.head_repeats`` when None); ``generator`` draws
         the timesteps and noise.
+
+        Token-drop training (an addition to the paper, off by default): the first
+        ``round(token_drop * B)`` samples see only a random subset of their vision tokens
+        (:func:`random_token_mask`, a kept share drawn uniformly from ``token_keep`` once per
+        call), run as the routed policy runs a pruned step (:meth:`compacted_z`, with the
+        proportional attention bias when ``cells``). A teacher trained so tolerates the
+        router's compaction; with ``token_drop=0`` nothing is drawn and the loss is the plain one.
         """
-        z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+        if not 0.0 <= token_drop <= 1.0:
+            raise ValueError(f"token_drop must be in [0, 1], got {token_drop}")
+        n_drop = round(token_drop * batch["pixels"].shape[0])
+        if not n_drop:
+            z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+        else:
+            lo, hi = token_keep
+            if not 0.0 < lo <= hi <= 1.0:
+                raise ValueError(
+                    f"token_keep must be (low, high) with 0 < low <= high <= 1, got {token_keep}"
+                )
+            V = self.encode_vision(batch["pixels"])
+            E, mask = self.embed_text(batch["task_id"])
+            proprio = batch["proprio"]
+            u = float(torch.rand((), generator=generator))
+            keep = lo + (hi - lo) * u
+            token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
+            sub = mask[:n_drop] if mask is not None else None
+            z_drop, _ = self.compacted_z(
+                V[:n_drop], E[:n_drop], sub, proprio[:n_drop], token_mask, cells=cells
+            )
+            parts = [z_drop]
+            if n_drop < V.shape[0]:
+                rest = mask[n_drop:] if mask is not None else None
+                parts.append(self.backbone_forward(V[n_drop:], E[n_drop:], rest, proprio[n_drop:]))
+            z = torch.cat(parts)
         target = batch["action_chunk"].to(z.dtype)
         reps = self.config.head_repeats if repeats is None else repeats
         return self.head.loss(z, target, generator=generator, repeats=reps)
