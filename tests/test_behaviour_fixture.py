@@ -1,5 +1,7 @@
-"""Refactors change no behaviour: the policies' outputs on a fixed observation sequence are
-bit-identical to a fixture recorded before the routing-config refactor (issue 12).
+"""Refactors change no behaviour: the policies' outputs on a fixed observation sequence match
+a fixture recorded before the routing-config refactor (issue 12): every mask, gate decision,
+key, count and FLOP count exactly, and every float to float32 rounding (torch releases differ in
+the last bits of their reductions: torch 2.15 moves some cached features by 1e-6 of 2.5).
 
 The fixture ``tests/fixtures/routing_behaviour.pt`` holds a tiny random teacher's and router's
 weights and configs, and, for the dense policy and every routed mode and method, the actions,
@@ -214,8 +216,12 @@ def test_fixture_exercises_hits_pruning_and_skipping(fixture_state):
     assert (~cases["static-layer-drop-given"]["route/layer_mask"][..., [0, 2]]).all()
 
 
+#: float outputs may differ from the fixture's by float32 rounding (another torch release)
+FLOAT_TOL = {"rtol": 1e-5, "atol": 1e-5}
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_outputs_bit_identical_to_the_recorded_fixture(fixture_state, name):
+def test_outputs_match_the_recorded_fixture(fixture_state, name):
     teacher, router, vis = _models(fixture_state)
     got = run_case(name, teacher, router, vis)
     # the fixture predates the cache's chunk entry (the default hit_chunk "decode" never reads
@@ -225,7 +231,10 @@ def test_outputs_bit_identical_to_the_recorded_fixture(fixture_state, name):
     assert sorted(got) == sorted(want)
     for key, value in want.items():
         assert got[key].dtype == value.dtype, key
-        assert torch.equal(got[key], value), f"{name}: {key} changed"
+        if value.dtype.is_floating_point and key != "route/flops":
+            torch.testing.assert_close(got[key], value, **FLOAT_TOL, msg=f"{name}: {key} changed")
+        else:
+            assert torch.equal(got[key], value), f"{name}: {key} changed"
 
 
 if __name__ == "__main__":

@@ -45,13 +45,17 @@ __all__ = [
 ]
 
 
-def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
-    """Sinusoidal embedding ``[N, dim]`` of timesteps ``t`` ``[N]`` (``cos`` half, ``sin`` half)."""
+def timestep_embedding(
+    t: torch.Tensor, dim: int, max_period: float = 10000.0, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """Sinusoidal embedding ``[N, dim]`` of timesteps ``t`` ``[N]`` (``cos`` half, ``sin`` half),
+    computed in ``dtype`` (a float64 model computes it in float64: a compiled graph may skip
+    a float32 round trip that eager code makes, so float64 code must not make one)."""
     half = dim // 2
     freqs = torch.exp(
-        -math.log(max_period) * torch.arange(half, dtype=torch.float32, device=t.device) / half
+        -math.log(max_period) * torch.arange(half, dtype=dtype, device=t.device) / half
     )
-    args = t.float()[:, None] * freqs[None]
+    args = t.to(dtype)[:, None] * freqs[None]
     return torch.cat((torch.cos(args), torch.sin(args)), dim=-1)
 
 
@@ -255,7 +259,7 @@ class DiffusionActionHead(nn.Module):
         x = noise.to(device=z.device, dtype=z.dtype)
         net = self.net
         t_emb = net.t_mlp(
-            timestep_embedding(torch.tensor(ts, device=z.device), net.width).to(z.dtype)
+            timestep_embedding(torch.tensor(ts, device=z.device), net.width, dtype=z.dtype)
         )
         mods = net.modulations(net.z_proj(z)[None] + t_emb[:, None])  # [K, B, M]
         for k, t in enumerate(ts):
