@@ -251,7 +251,8 @@ class BCOptions:
     amp: bool = _option(
         False,
         "bfloat16 autocast of the forward pass (the loss and the optimizer stay float32); on "
-        "CPUs with AVX512-BF16 about 1.5-2x faster per step",
+        "CPUs with AVX512-BF16 about 1.5-2x faster per step, on CPUs without it (no native "
+        "bfloat16) many times slower",
     )
     init_from: str | None = _option(
         None,
