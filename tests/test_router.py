@@ -866,3 +866,16 @@ def test_rekey_coarsens_the_cache_key_and_travels_with_the_router(tmp_path):
     assert router.config.hash_bits == 4 and router.config.delta_max_norm == 2.0
     with pytest.raises(ValueError, match="delta_max_norm"):
         pol.model.rekey(delta_max_norm=0.0)
+
+
+def test_another_teacher_with_the_default_router_warns_that_its_router_is_untrained(tmp_path):
+    import warnings
+
+    path = tmp_path / "dense.pt"
+    DenseVLAPolicy(tiny_teacher()).save_checkpoint(path)
+    with pytest.warns(UserWarning, match="not the shipped teacher.*untrained"):
+        pol = RoutedVLAPolicy.from_checkpoint(path, mode="tokens")
+    assert pol.model.router is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RoutedVLAPolicy.from_checkpoint(path, "none", mode="tokens")  # asked for: no warning

@@ -10,6 +10,7 @@ Writes one JSON summary per task (success rate, Wilson 95% interval, per-episode
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,12 +68,22 @@ class EvaluateOptions:
     )
 
 
+#: the methods whose gates come from a router
+ROUTER_METHODS = ("ac2", "visual-only")
+
+
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
     r = opts.routing
     router = resolve_router(opts.router, opts.checkpoint)
     routed = r.mode != "dense" or r.method != "ac2" or opts.router not in (None, "default")
+    if routed and router is None and opts.router == "default" and r.method in ROUTER_METHODS:
+        warnings.warn(
+            f"{opts.checkpoint!r} is not the shipped teacher, so the default router (distilled "
+            "for the shipped teacher) is not used and the router is untrained; pass --router",
+            stacklevel=1,
+        )
     if routed:
         # a router checkpoint brings its routing options; the flags given override them
         base = RoutedVLAPolicy.from_checkpoint(

@@ -262,7 +262,15 @@ class RoutedVLAPolicy(VLAPolicyBase):
         data = load_checkpoint(teacher_path, "teacher")
         teacher = dense_vla_from_dict(data, teacher_path)
         router, hash_stats, saved = None, None, None
+        asked_default = router_path is not None and str(router_path) == "default"
         router_path = resolve_router(router_path, teacher_path)
+        if router_path is None and asked_default:
+            warnings.warn(
+                f"{str(teacher_path)!r} is not the shipped teacher, so the default router "
+                "(distilled for the shipped teacher) is not used and the router is untrained; "
+                "pass router_path (--router) to use a distilled one, or 'none' to silence this",
+                stacklevel=2,
+            )
         if router_path is not None:
             router, meta = load_router(router_path, teacher.config)
             hash_stats = meta.get("hash")
