@@ -42,7 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
-from ac2vla_rl.models.vla import DenseVLA
+from ac2vla_rl.models.vla import DenseVLA, check_token_drop
 from ac2vla_rl.policy.dense import load_dense_vla
 
 __all__ = [
@@ -519,7 +519,7 @@ def _train_steps(
 ) -> None:
     """Steps ``state.start .. opts.steps - 1``: log, check and checkpoint as ``opts`` says."""
     model, opt, history = state.model, state.optimizer, state.history
-    _check_token_drop(opts)
+    check_token_drop(opts.token_drop, opts.token_keep)
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
@@ -573,17 +573,6 @@ def _train_steps(
             bar.update(1)
     if bar is not None:
         bar.close()
-
-
-def _check_token_drop(opts: BCOptions) -> None:
-    """``token_drop`` in [0, 1] and ``token_keep`` a range ``low <= high`` in (0, 1]."""
-    if not 0.0 <= opts.token_drop <= 1.0:
-        raise ValueError(f"token_drop must be in [0, 1], got {opts.token_drop}")
-    keep = list(opts.token_keep)
-    if len(keep) != 2 or not 0.0 < keep[0] <= keep[1] <= 1.0:
-        raise ValueError(
-            f"token_keep must be two shares (low high) with 0 < low <= high <= 1, got {keep}"
-        )
 
 
 def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:

@@ -20,6 +20,7 @@ import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
+from ac2vla_rl.models.methods import gate_source
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.policy.routed import resolve_router
@@ -68,17 +69,13 @@ class EvaluateOptions:
     )
 
 
-#: the methods whose gates come from a router
-ROUTER_METHODS = ("ac2", "visual-only")
-
-
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
     torch.set_num_threads(opts.threads)
     r = opts.routing
     router = resolve_router(opts.router, opts.checkpoint)
     routed = r.mode != "dense" or r.method != "ac2" or opts.router not in (None, "default")
-    if routed and router is None and opts.router == "default" and r.method in ROUTER_METHODS:
+    if routed and router is None and opts.router == "default" and gate_source(r.method).uses_router:
         warnings.warn(
             f"{opts.checkpoint!r} is not the shipped teacher, so the default router (distilled "
             "for the shipped teacher) is not used and the router is untrained; pass --router",

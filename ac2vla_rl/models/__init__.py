@@ -42,7 +42,12 @@ from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.text import TextEmbedder, embed_instructions
 from ac2vla_rl.models.vision import VisionEncoder
-from ac2vla_rl.models.vla import DenseVLA, registered_instructions
+from ac2vla_rl.models.vla import (
+    DenseVLA,
+    check_token_drop,
+    random_token_mask,
+    registered_instructions,
+)
 
 __all__ = [
     "AdaptiveEnsembler",
@@ -59,11 +64,13 @@ __all__ = [
     "VisionEncoder",
     "apply_rope",
     "backbone_flops",
+    "check_token_drop",
     "default_positions",
     "dense_step_flops",
     "embed_instructions",
     "head_flops",
     "measure_flops",
+    "random_token_mask",
     "registered_instructions",
     "rope_angles",
     "vision_flops",

@@ -33,7 +33,24 @@ from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.text import TextEmbedder
 from ac2vla_rl.models.vision import VisionEncoder
 
-__all__ = ["DenseVLA", "random_token_mask", "registered_instructions"]
+__all__ = ["DenseVLA", "check_token_drop", "random_token_mask", "registered_instructions"]
+
+
+def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
+    """Raise ``ValueError`` unless ``token_drop`` is in [0, 1] and ``token_keep`` is a range
+    ``(low, high)`` with ``0 < low <= high <= 1`` (:meth:`DenseVLA.loss`'s token-drop options).
+
+    Examples:
+        >>> from ac2vla_rl.models.vla import check_token_drop
+        >>> check_token_drop(0.5, (0.3, 0.9))
+    """
+    if not 0.0 <= token_drop <= 1.0:
+        raise ValueError(f"token_drop must be in [0, 1], got {token_drop}")
+    keep = list(token_keep)
+    if len(keep) != 2 or not 0.0 < keep[0] <= keep[1] <= 1.0:
+        raise ValueError(
+            f"token_keep must be two shares (low, high) with 0 < low <= high <= 1, got {keep}"
+        )
 
 
 def random_token_mask(
@@ -352,17 +369,12 @@ class DenseVLA(nn.Module):
         proportional attention bias when ``cells``). A teacher trained so tolerates the
         router's compaction; with ``token_drop=0`` nothing is drawn and the loss is the plain one.
         """
-        if not 0.0 <= token_drop <= 1.0:
-            raise ValueError(f"token_drop must be in [0, 1], got {token_drop}")
+        check_token_drop(token_drop, token_keep)
         n_drop = round(token_drop * batch["pixels"].shape[0])
         if not n_drop:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
             lo, hi = token_keep
-            if not 0.0 < lo <= hi <= 1.0:
-                raise ValueError(
-                    f"token_keep must be (low, high) with 0 < low <= high <= 1, got {token_keep}"
-                )
             V = self.encode_vision(batch["pixels"])
             E, mask = self.embed_text(batch["task_id"])
             proprio = batch["proprio"]
