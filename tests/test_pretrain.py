@@ -105,7 +105,8 @@ def test_random_shift_is_seeded_and_keeps_shape():
     assert torch.equal(random_shift(x, 0, step_generator(0, 5)), x)
 
 
-def test_tiny_config_trains_and_the_loss_falls():
+@pytest.mark.parametrize("token_drop", [0.0, 0.5])  # 0.5: half of each batch pruned
+def test_tiny_config_trains_and_the_loss_falls(token_drop):
     opts = BCOptions(
         steps=60,
         batch_size=15,
@@ -114,6 +115,8 @@ def test_tiny_config_trains_and_the_loss_falls():
         shift_pixels=0,
         log_every=1,
         progress=False,
+        token_drop=token_drop,
+        token_keep=[0.5, 1.0],
     )
     result = train_bc(CFG, demos(), opts)
     losses = [h["loss"] for h in result.history]

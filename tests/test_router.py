@@ -879,3 +879,5 @@ def test_another_teacher_with_the_default_router_warns_that_its_router_is_untrai
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         RoutedVLAPolicy.from_checkpoint(path, "none", mode="tokens")  # asked for: no warning
+        # a method without a router has nothing untrained to warn of
+        RoutedVLAPolicy.from_checkpoint(path, method="fastv-style", mode="tokens")

@@ -116,23 +116,6 @@ def test_token_drop_gradients_reach_the_teacher_through_the_compacted_path():
         assert grad is not None and grad.abs().sum() > 0, name
 
 
-def test_tiny_config_trains_with_token_drop():
-    opts = BCOptions(
-        steps=60,
-        batch_size=15,
-        lr=3e-3,
-        warmup_steps=5,
-        shift_pixels=0,
-        log_every=1,
-        progress=False,
-        token_drop=0.5,
-        token_keep=[0.5, 1.0],
-    )
-    result = train_bc(CFG, demos(), opts)
-    losses = [h["loss"] for h in result.history]
-    assert sum(losses[-10:]) / 10 < 0.7 * sum(losses[:10]) / 10
-
-
 @pytest.mark.parametrize(
     "options, message",
     [

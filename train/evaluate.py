@@ -10,7 +10,6 @@ Writes one JSON summary per task (success rate, Wilson 95% interval, per-episode
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,7 +19,6 @@ import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
-from ac2vla_rl.models.methods import gate_source
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.policy.routed import resolve_router
@@ -75,17 +73,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     r = opts.routing
     router = resolve_router(opts.router, opts.checkpoint)
     routed = r.mode != "dense" or r.method != "ac2" or opts.router not in (None, "default")
-    if routed and router is None and opts.router == "default" and gate_source(r.method).uses_router:
-        warnings.warn(
-            f"{opts.checkpoint!r} is not the shipped teacher, so the default router (distilled "
-            "for the shipped teacher) is not used and the router is untrained; pass --router",
-            stacklevel=1,
-        )
     if routed:
         # a router checkpoint brings its routing options; the flags given override them
         base = RoutedVLAPolicy.from_checkpoint(
             opts.checkpoint,
-            router,
+            opts.router,  # resolved as above; "default" for another teacher warns there
             r if router is None else None,
             ensemble=opts.ensemble,
             compile=opts.compile,

@@ -417,18 +417,9 @@ class RoutedVLA(nn.Module):
                 timer=self.timer,
             )
         tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        timer = self.timer
-        angles = t.backbone.rope(positions, tokens.dtype)
-        if timer is not None:
-            timer.lap("compaction")
-        h = run_gated_blocks(t.inference_blocks(), tokens, angles, kpm, layer_mask)
-        n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
-        if kpm is not None:
-            n_tok = kpm.sum(-1)
-        z = t.backbone.ln_f(h[:, -1])
-        if timer is not None:
-            timer.lap("gated blocks")
-        return z, n_tok
+        return t.gated_z(
+            tokens, positions, kpm, layer_mask, blocks=t.inference_blocks(), timer=self.timer
+        )
 
     def _late_pruned_z(
         self,

@@ -292,19 +292,39 @@ class DenseVLA(nn.Module):
             pad = torch.ones_like(tokens[..., 0], dtype=torch.bool)
             pad[:, : packed.valid.shape[1]] = packed.valid
             kpm = pad if kpm is None else kpm & pad
-        attn_mask = kpm
+        attn_mask = None
         if cells:
             # proportional attention: a kept patch's key counts for its cell of dropped patches
             bias = torch.zeros(tokens.shape[:2], device=V.device, dtype=tokens.dtype)
             kept = cell_sizes(token_mask).gather(1, packed.index).to(bias.dtype)
             bias[:, : kept.shape[1]] = cell_key_bias(kept)
             attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
+        return self.gated_z(
+            tokens, positions, kpm, layer_mask, attn_mask, blocks=blocks, timer=timer
+        )
+
+    def gated_z(
+        self,
+        tokens: torch.Tensor,
+        positions: torch.Tensor,
+        kpm: torch.Tensor | None,
+        layer_mask: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
+        *,
+        blocks: Sequence[Callable[..., torch.Tensor]] | None = None,
+        timer: Any = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layer-gated backbone on an assembled sequence (:meth:`assemble`'s ``tokens``,
+        ``positions`` and key-padding mask ``kpm``; ``attn_mask`` replaces ``kpm`` in the
+        attention when given, e.g. with a bias) and the final norm: ``z`` ``[B, d]`` and the
+        tokens in each sample's sequence ``[B]``."""
         angles = self.backbone.rope(positions, tokens.dtype)
         if timer is not None:
             timer.lap("compaction")
         blocks = self.backbone.blocks if blocks is None else blocks
-        h = run_gated_blocks(blocks, tokens, angles, attn_mask, layer_mask)
-        n_tok = torch.full((V.shape[0],), tokens.shape[1], device=V.device)
+        mask = kpm if attn_mask is None else attn_mask
+        h = run_gated_blocks(blocks, tokens, angles, mask, layer_mask)
+        n_tok = torch.full((tokens.shape[0],), tokens.shape[1], device=tokens.device)
         if kpm is not None:
             n_tok = kpm.sum(-1)
         z = self.backbone.ln_f(h[:, -1])

@@ -264,13 +264,6 @@ class RoutedVLAPolicy(VLAPolicyBase):
         router, hash_stats, saved = None, None, None
         asked_default = router_path is not None and str(router_path) == "default"
         router_path = resolve_router(router_path, teacher_path)
-        if router_path is None and asked_default:
-            warnings.warn(
-                f"{str(teacher_path)!r} is not the shipped teacher, so the default router "
-                "(distilled for the shipped teacher) is not used and the router is untrained; "
-                "pass router_path (--router) to use a distilled one, or 'none' to silence this",
-                stacklevel=2,
-            )
         if router_path is not None:
             router, meta = load_router(router_path, teacher.config)
             hash_stats = meta.get("hash")
@@ -281,6 +274,13 @@ class RoutedVLAPolicy(VLAPolicyBase):
         if routing is None:
             routing = saved or RoutingConfig()
         policy = cls(teacher, router, routing, device=device, **kwargs)
+        if router_path is None and asked_default and policy.model.router is not None:
+            warnings.warn(
+                f"{str(teacher_path)!r} is not the shipped teacher, so the default router "
+                "(distilled for the shipped teacher) is not used and the router is untrained; "
+                "pass router_path (--router) to use a distilled one, or 'none' to silence this",
+                stacklevel=2,
+            )
         if hash_stats is None:
             hash_stats = dict(data.get("metadata", {})).get("vision_pool_stats")
         if hash_stats is not None:
