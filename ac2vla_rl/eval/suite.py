@@ -314,7 +314,7 @@ def _worker_block(
     torch.set_num_threads(threads)
     key = json.dumps(asdict(setting), sort_keys=True)
     if key not in _WORKER_POLICIES:
-        if len(_WORKER_POLICIES) >= 8:
+        if len(_WORKER_POLICIES) >= 16:
             _WORKER_POLICIES.pop(next(iter(_WORKER_POLICIES)))
         _WORKER_POLICIES[key] = setting.build(teacher)
     policy = _WORKER_POLICIES[key]
@@ -779,7 +779,14 @@ def measure_latency(
         if stored_only:
             raise NotStored(f"the latency of {task} is not stored under {out}")
         policies = {s.name: TimedPolicy(s.build(teacher)) for s in settings}
-        envs = {n: make_record_env(task, p, max_steps=steps) for n, p in policies.items()}
+        # one env per kind of cache state (an episode starts with a reset, which empties it)
+        shared: dict[tuple, Any] = {}
+        envs = {}
+        for n, p in policies.items():
+            kind = (p.needs_cache, getattr(getattr(p.policy, "model", None), "cache_slots", None))
+            if kind not in shared:
+                shared[kind] = make_record_env(task, p, max_steps=steps)
+            envs[n] = shared[kind]
         ms: dict[str, list[float]] = {n: [] for n in policies}
         names = list(policies)
         bar = None
@@ -799,7 +806,7 @@ def measure_latency(
         finally:
             if bar is not None:
                 bar.close()
-            for env in envs.values():
+            for env in shared.values():
                 env.close()
         per_task[task] = ms
         if path is not None:
