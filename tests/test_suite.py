@@ -140,6 +140,8 @@ def test_bad_settings_and_options_are_refused_with_what_is_accepted():
         SuiteOptions(episodes=0)
     with pytest.raises(ValueError, match="latency_rounds must be >= 2"):
         SuiteOptions(latency_rounds=1)
+    with pytest.raises(ValueError, match="unknown tasks \\['Lfit'\\]; accepted: Lift"):
+        SuiteOptions(tasks=["Lfit"])
 
 
 # -- episodes on the real env, a tiny teacher ----------------------------------------------------
@@ -361,3 +363,10 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
     res2 = json.loads((out / "results.json").read_text())
     assert res2["methods"] == res["methods"] and res2["grid"] == res["grid"]
     assert "| visual-only |" in rebuilt.stdout
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    result = doctest.testmod(suite)
+    assert result.failed == 0 and result.attempted > 0

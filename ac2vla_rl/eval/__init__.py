@@ -1,7 +1,18 @@
-"""Closed-loop evaluation: success rates with Wilson intervals, JSON summaries, the blind check."""
+"""Closed-loop evaluation: success rates with Wilson intervals, JSON summaries, the blind check,
+and the method-comparison suite (:mod:`ac2vla_rl.eval.suite`)."""
 
 from ac2vla_rl.eval.blind import BlindPolicy
 from ac2vla_rl.eval.success import evaluate_success, make_eval_env, wilson_interval
+from ac2vla_rl.eval.suite import Setting, SuiteOptions, run_suite
 from ac2vla_rl.eval.timing import TimedPolicy
 
-__all__ = ["BlindPolicy", "TimedPolicy", "evaluate_success", "make_eval_env", "wilson_interval"]
+__all__ = [
+    "BlindPolicy",
+    "Setting",
+    "SuiteOptions",
+    "TimedPolicy",
+    "evaluate_success",
+    "make_eval_env",
+    "run_suite",
+    "wilson_interval",
+]

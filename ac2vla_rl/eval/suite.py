@@ -653,6 +653,12 @@ class SuiteOptions:
             raise ValueError(f"share_tolerance must be >= 0, got {self.share_tolerance}")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
+        from ac2vla_rl.envs import task_names
+
+        known = task_names()
+        bad = [t for t in [*self.tasks, self.figure_task] if t not in known]
+        if bad:
+            raise ValueError(f"unknown tasks {bad}; accepted: {', '.join(known)}")
 
     @property
     def teacher_path(self) -> str:
