@@ -133,17 +133,17 @@ class Setting:
         if self.dense and self.routing:
             raise ValueError(f"setting {self.name!r}: the dense teacher takes no routing options")
 
-    def build(self, teacher: str | os.PathLike, *, device: str = "cpu") -> Any:
-        """The policy (seeded 0; each episode reseeds its noise)."""
+    def build(
+        self, teacher: str | os.PathLike, *, device: str = "cpu", compile: bool = False
+    ) -> Any:
+        """The policy (seeded 0; each episode reseeds its noise); ``compile`` runs it through
+        compiled graphs (``torch.compile``)."""
         from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
+        kw = dict(ensemble=self.ensemble, device=device, seed=0, compile=compile)
         if self.dense:
-            return DenseVLAPolicy.from_checkpoint(
-                teacher, ensemble=self.ensemble, device=device, seed=0
-            )
-        return RoutedVLAPolicy.from_checkpoint(
-            teacher, self.router, ensemble=self.ensemble, device=device, seed=0, **self.routing
-        )
+            return DenseVLAPolicy.from_checkpoint(teacher, **kw)
+        return RoutedVLAPolicy.from_checkpoint(teacher, self.router, **kw, **self.routing)
 
     def spec(self, teacher: str | os.PathLike) -> dict[str, Any]:
         """What the results depend on: the teacher's and router's file hashes, the options."""
@@ -623,6 +623,10 @@ class SuiteOptions:
     )
     latency_steps: int = field(default=50, metadata={"help": "latency: steps per episode"})
     latency_threads: int = field(default=1, metadata={"help": "latency: torch threads"})
+    latency_compile: bool = field(
+        default=False,
+        metadata={"help": "latency: run the policies compiled (torch.compile); success is eager"},
+    )
     figure_task: str = field(default="PickPlaceCan", metadata={"help": "Figure 4's task"})
     phases: list[str] = field(
         default_factory=lambda: list(PHASES), metadata={"help": f"phases to run: {PHASES}"}
@@ -749,6 +753,7 @@ def measure_latency(
     steps: int = 50,
     seed: int = 10_000,
     threads: int = 1,
+    compile: bool = False,
     out: str | os.PathLike | None = None,
     progress: bool = True,
     stored_only: bool = False,
@@ -756,7 +761,8 @@ def measure_latency(
     """Per-step policy latency of each setting in closed loop, in this process: for each task,
     ``rounds`` rounds of one ``steps``-step episode per setting (seed ``seed + round``), the
     settings interleaved and their order rotated each round; round 0 is a warm-up and is not
-    counted. With ``out``, each task's result is stored as ``out/latency/<task>.json`` and
+    counted (with ``compile``, the policies run compiled and the warm-up round builds their
+    graphs). With ``out``, each task's result is stored as ``out/latency/<task>.json`` and
     reused when its spec matches (with ``stored_only``, :class:`NotStored` is raised instead of
     measuring).
 
@@ -776,6 +782,7 @@ def measure_latency(
             "steps": steps,
             "seed": seed,
             "threads": threads,
+            "compile": compile,
         }
         path = None if out is None else Path(out) / "latency" / f"{task}.json"
         old = None if path is None else _read_json(path)
@@ -784,7 +791,7 @@ def measure_latency(
             continue
         if stored_only:
             raise NotStored(f"the latency of {task} is not stored under {out}")
-        policies = {s.name: TimedPolicy(s.build(teacher)) for s in settings}
+        policies = {s.name: TimedPolicy(s.build(teacher, compile=compile)) for s in settings}
         # one env per kind of cache state (an episode starts with a reset, which empties it)
         shared: dict[tuple, Any] = {}
         envs = {}
@@ -1109,6 +1116,7 @@ def build_results(
             "warmup_rounds": 1,
             "steps": opts.latency_steps,
             "threads": opts.latency_threads,
+            "compile": opts.latency_compile,
             "seeds": [opts.seed, opts.seed + opts.latency_rounds - 1],
         },
         "machine": machine_info(),
@@ -1313,6 +1321,7 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
             steps=opts.latency_steps,
             seed=opts.seed,
             threads=opts.latency_threads,
+            compile=opts.latency_compile,
             out=out,
             progress=opts.progress,
             stored_only="latency" not in opts.phases,
