@@ -207,6 +207,35 @@ def test_a_crashed_run_keeps_its_finished_blocks_and_resumes_to_the_same_result(
     assert resumed == straight
 
 
+def test_blocks_run_block_then_task_then_setting_so_a_cut_off_run_holds_a_balanced_table(
+    teacher, tmp_path, monkeypatch
+):
+    calls = []
+
+    def stub(setting, teacher_, task, indices, seed, env_options, threads):
+        calls.append((indices[0], task, setting.name))
+        if len(calls) == 5:  # cut off in the third block
+            raise KeyboardInterrupt("killed")
+        return [(True, 1, {"flops_per_step": 1.0}) for _ in indices]
+
+    monkeypatch.setattr(suite, "_worker_block", stub)
+    kw = dict(teacher=teacher, out=tmp_path, block=2, max_steps=3)
+    with pytest.raises(KeyboardInterrupt):
+        run_settings(_settings(), ["Lift", "Door"], 6, 0, **kw)
+    assert calls == [
+        (0, "Lift", "dense"),
+        (0, "Lift", "tokens"),
+        (0, "Door", "dense"),
+        (0, "Door", "tokens"),
+        (2, "Lift", "dense"),
+    ]
+    # the first block of every task and setting is stored: 2 episodes each report alone
+    part = run_settings(_settings(), ["Lift", "Door"], 2, 0, stored_only=True, **kw)
+    assert {n: {t: r["seeds"] for t, r in v.items()} for n, v in part.items()} == {
+        n: {"Lift": [0, 1], "Door": [0, 1]} for n in ("dense", "tokens")
+    }
+
+
 @pytest.mark.slow
 def test_two_workers_give_the_same_episodes_as_one(teacher, tmp_path):
     kw = dict(teacher=teacher, block=1, max_steps=3)

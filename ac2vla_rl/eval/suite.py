@@ -30,9 +30,11 @@ Episodes run in blocks (``block`` seeds of one setting and task), by a pool of `
 spawned processes that keep their policies loaded. A block's result is written atomically to
 ``out/episodes/<setting>/<task>_<first seed>_<n>.json`` with the setting's spec (teacher and
 router file hashes, routing options), so a killed run loses at most the blocks in flight, and a
-changed setting is run again rather than mixed up with the old one. Blocks are ordered task,
-then block, then setting, so the methods advance together and the progress bar's running
-success per method compares like with like.
+changed setting is run again rather than mixed up with the old one. Blocks are ordered block,
+then task, then setting, so the methods and tasks advance together: the progress bar's running
+success per method compares like with like, and a run cut off after its first k blocks already
+holds a balanced table of ``k * block`` episodes per method and task (``--episodes`` of that
+count with ``--phases report`` reports it from the stored blocks).
 
 Examples:
     >>> from ac2vla_rl.eval.suite import choose_setting, main_settings, paired_difference
@@ -400,8 +402,8 @@ def run_settings(
     blocks = [list(range(b, min(b + block, episodes))) for b in range(0, episodes, block)]
     units: dict[tuple[str, str, int], dict[str, Any]] = {}
     todo = []
-    for task in tasks:
-        for b in blocks:
+    for b in blocks:
+        for task in tasks:
             for s in settings:
                 path = (
                     Path(out) / "episodes" / _slug(s.name) / f"{task}_{seed + b[0]}_{len(b)}.json"
