@@ -736,6 +736,29 @@ def test_baseline_methods_run_and_decide_their_own_axis():
     assert vis["route", "layer_mask"].sum(-1).tolist() == [3, 3]
 
 
+@pytest.mark.parametrize("method", ["ac2", "fastv-style", "static-layer-drop"])
+def test_writing_into_a_step_output_in_place_leaves_the_next_step_unchanged(method):
+    # TensorDict ``set`` into an existing entry writes in place; a mask that was a view of a
+    # policy buffer (the static drop's, once) took every later step's layers to none
+    teacher = tiny_teacher(n_layers=4)
+    kw = dict(method=method, static_drop=[1], seed=0)
+    if method == "ac2":
+        kw["mode"] = "tokens+layers"  # no cache: the same observation twice
+    pol = RoutedVLAPolicy(teacher, **kw)
+    td = obs(2)
+    first = pol(td.clone())
+    kept = {k: first["route", k].clone() for k in ("token_mask", "layer_mask")}
+    for key in ("token_mask", "layer_mask", "token_scores", "layer_probs", "flops"):
+        value = first.get(("route", key), None)
+        if value is not None:
+            value.zero_()
+    again = pol(td.clone())
+    assert again["route", "layer_mask"].sum().item() > 0
+    assert again["route", "token_mask"].sum().item() > 0
+    for key, value in kept.items():
+        assert torch.equal(again["route", key], value), key
+
+
 def test_fastv_style_equals_dense_when_keeping_every_token():
     teacher = tiny_teacher(n_layers=4)
     td = obs(2)

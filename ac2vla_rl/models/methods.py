@@ -272,7 +272,9 @@ class StaticDropGates(GateSource):
     """Static layer drop (no router): the same layers skipped at every step."""
 
     def layer_mask(self, routed, probs, n):
-        return routed.static_layer_mask.expand(n, routed.config.n_layers)
+        # a copy: the step's outputs are written in place downstream (TensorDict ``set`` into an
+        # existing entry), and a view would carry such a write into the buffer itself
+        return routed.static_layer_mask.expand(n, routed.config.n_layers).clone()
 
 
 _SOURCES: dict[str, type[GateSource]] = {
