@@ -325,7 +325,7 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
         "--grid-episodes",
         "1",
         "--block",
-        "1",
+        "2",
         "--workers",
         "1",
         "--max-steps",
