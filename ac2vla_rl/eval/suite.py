@@ -1138,6 +1138,10 @@ def _num(x: float | None, fmt: str) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
 
 
+def _speedup(x: float | None) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}x"
+
+
 def _diff(d: Mapping[str, Any] | None) -> str:
     if not d:
         return "-"
@@ -1168,11 +1172,27 @@ def results_markdown(results: Mapping[str, Any]) -> str:
             lines.append(
                 f"| {name} | " + " | ".join(per) + f" | {_pct(m['success'])} ({100 * lo:.0f}-"
                 f"{100 * hi:.0f}%) | {_diff(m.get('paired_vs_dense')) if name != 'dense' else '-'} "
-                f"| {_num(m.get('speedup'), '.2f')}x | {_pct(m.get('flops_share'), 1)} | "
+                f"| {_speedup(m.get('speedup'))} | {_pct(m.get('flops_share'), 1)} | "
                 f"{_num(m.get('latency_ms'), '.2f')} / {_num(m.get('latency_p90_ms'), '.2f')} | "
                 f"{_pct(m.get('cache_hit_rate'))} | {_num(m.get('tokens_kept'), '.1f')} | "
                 f"{_num(m.get('layers_run'), '.2f')} |"
             )
+        lines += [
+            "",
+            "Tokens kept and layers run are means per step, a cache hit counting 0 of each (it "
+            "runs no backbone); the FLOPs share is the counted FLOPs per step over dense's on the "
+            "same episodes.",
+        ]
+        tuned = (results.get("tuning") or {}).get("chosen") or {}
+        if tuned:
+            lines += [
+                "Baselines' knobs (tuned on the selection seeds, below): "
+                + "; ".join(
+                    f"`{m}` " + ", ".join(f"{k}={v}" for k, v in knobs.items())
+                    for m, knobs in tuned.items()
+                )
+                + "."
+            ]
         vs = [
             (n, m["paired_vs_ac2"])
             for n, m in methods.items()
@@ -1199,7 +1219,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
             lo, hi = r["success_ci"]
             lines.append(
                 f"| {r['value']:g} | {_pct(r['success'])} ({100 * lo:.0f}-{100 * hi:.0f}%) | "
-                f"{_diff(r.get('paired_vs_dense'))} | {_num(r.get('speedup'), '.2f')}x | "
+                f"{_diff(r.get('paired_vs_dense'))} | {_speedup(r.get('speedup'))} | "
                 f"{_pct(r.get('flops_share'), 1)} | {_pct(r.get('cache_hit_rate'))} | "
                 f"{_num(r.get('tokens_kept'), '.1f')} | {_num(r.get('layers_run'), '.2f')} |"
             )
@@ -1216,7 +1236,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         for r in grid:
             lines.append(
                 f"| {r['keep_ratio']:g} | {r['layer_count']} | {_pct(r['success'])} | "
-                f"{_num(r.get('speedup'), '.2f')}x | {_pct(r.get('flops_share'), 1)} | "
+                f"{_speedup(r.get('speedup'))} | {_pct(r.get('flops_share'), 1)} | "
                 f"{_pct(r.get('cache_hit_rate'))} |"
             )
     tuning = results.get("tuning")
