@@ -272,8 +272,10 @@ class StaticDropGates(GateSource):
     """Static layer drop (no router): the same layers skipped at every step."""
 
     def layer_mask(self, routed, probs, n):
-        # a copy: the step's outputs are written in place downstream (TensorDict ``set`` into an
-        # existing entry), and a view would carry such a write into the buffer itself
+        # a copy: the step's outputs are written in place downstream, and a view would carry
+        # such a write into the buffer itself. The writer: TorchRL's ``Collector.reset()`` calls
+        # ``self._carrier.zero_()`` (torchrl 0.15, collectors/_single.py), zeroing every tensor the
+        # carrier still holds from the last step, this mask included
         return routed.static_layer_mask.expand(n, routed.config.n_layers).clone()
 
 
