@@ -482,7 +482,10 @@ def _trainer_checkpoint(opts: BCOptions, config: VLAConfig | None) -> dict[str, 
         return None
     saved = load_checkpoint(path, "bc_trainer")
     if config is not None and config != VLAConfig.from_dict(dict(saved["config"])):
-        raise ValueError(f"cannot resume {path!r}: its VLAConfig differs from the one given")
+        raise ValueError(
+            f"cannot resume {path!r}: its VLAConfig differs from the one given (use another "
+            "trainer checkpoint (pretrain.py --train-checkpoint), or the same config)"
+        )
     _check_options(saved["metadata"]["bc_options"], opts, path)
     return saved
 

@@ -30,12 +30,29 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
+import os
+import sys
 import types
 import typing
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-__all__ = ["explicit_options", "options_given", "options_parser", "parse_options"]
+__all__ = [
+    "BAD_INPUT_ERRORS",
+    "error_line",
+    "explicit_options",
+    "options_given",
+    "options_parser",
+    "parse_options",
+    "run_cli",
+]
+
+#: exceptions that mean a bad input or a bad environment (not a bug): a script reports them as
+#: one line and exits 2
+BAD_INPUT_ERRORS: tuple[type[BaseException], ...] = (ValueError, KeyError, OSError)
+#: set to 1 to see the traceback of a bad-input error
+TRACEBACK_ENV = "AC2VLA_TRACEBACK"
 
 T = TypeVar("T")
 
@@ -180,3 +197,55 @@ def explicit_options(cls: type, argv: list[str] | None, part: Any) -> dict[str, 
     groups = {f.name for f in dataclasses.fields(cls) if _hints(cls)[f.name] is type(part)}
     mine = {name for name, *_, group in _fields(cls) if group in groups}
     return {name: getattr(part, name) for name in sorted(given & mine)}
+
+
+def error_line(err: BaseException) -> str:
+    """The one-line message a script prints for ``err``: its text (a ``KeyError``'s without the
+    quotes ``str`` adds), and for a full disk or a read-only folder what to do about it.
+
+    Examples:
+        >>> from ac2vla_rl.cli import error_line
+        >>> error_line(KeyError("unknown task 'Lfit'; registered tasks: Lift"))
+        "error: unknown task 'Lfit'; registered tasks: Lift"
+    """
+    if isinstance(err, KeyError) and len(err.args) == 1 and isinstance(err.args[0], str):
+        text = err.args[0]
+    else:
+        text = str(err) or type(err).__name__
+    if isinstance(err, OSError):
+        where = f" ({err.filename})" if err.filename else ""
+        if err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            text = (
+                f"no space left on the output folder's disk{where}: free space or pick another "
+                "--out, then rerun the same command (what was written before is kept)"
+            )
+        elif err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            text = (
+                f"cannot write{where}: the folder is read-only or not yours ({err.strerror}); "
+                "pick another --out"
+            )
+    return "error: " + " ".join(text.split())
+
+
+def run_cli(main: Callable[..., Any], *args: Any) -> Any:
+    """Run a script's ``main(*args)``; a bad input (:data:`BAD_INPUT_ERRORS`) prints
+    :func:`error_line` on stderr and exits with status 2, like a bad flag does (set
+    ``AC2VLA_TRACEBACK=1`` for the traceback). Other exceptions (bugs) propagate unchanged.
+
+    Examples:
+        >>> from ac2vla_rl.cli import run_cli
+        >>> def main():
+        ...     raise ValueError("keep_ratio must be in (0, 1], got 2.0")
+        >>> try:
+        ...     run_cli(main)
+        ... except SystemExit as stop:
+        ...     print(stop.code)
+        2
+    """
+    try:
+        return main(*args)
+    except BAD_INPUT_ERRORS as err:
+        if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
+            raise
+        print(error_line(err), file=sys.stderr, flush=True)
+        raise SystemExit(2) from None

@@ -46,11 +46,13 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -59,11 +61,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
+from ac2vla_rl.diskspace import reserve_space
 from ac2vla_rl.envs.tasks import get_task, task_names
+from ac2vla_rl.safe_load import load_tensordict_folder
 
 __all__ = [
     "FORMAT_VERSION",
@@ -335,7 +339,9 @@ class DemoStore:
             )
         # read-only: copy-on-write mappings, which work on read-only files and never carry a
         # stray write to the disk
-        rows = TensorDict.load_memmap(folder, mode="r" if self.readonly else None)
+        rows = load_tensordict_folder(
+            folder, mode="r" if self.readonly else None, what="demo storage"
+        )
         missing = [_key_name(k) for k in self.frame_keys if k not in rows.keys(include_nested=True)]
         if missing:
             raise ValueError(
@@ -362,12 +368,28 @@ class DemoStore:
             index += 1
         name = "storage" if index == 0 else f"storage-{index}"
         # every key laid out for `capacity` frames, as a LazyMemmapStorage allocates itself
-        rows = (
-            example[0]
-            .clone()
-            .expand(capacity)
-            .memmap_like(prefix=self._storage_path(name), existsok=False)
-        )
+        try:
+            rows = (
+                example[0]
+                .clone()
+                .expand(capacity)
+                .memmap_like(prefix=self._storage_path(name), existsok=False)
+            )
+            reserve_space(self._storage_path(name))
+        except RuntimeError as err:  # tensordict reports a full disk as a RuntimeError
+            shutil.rmtree(self._storage_path(name), ignore_errors=True)
+            found = re.search(r"\((\d+)\)\s*$", str(err))
+            code = int(found.group(1)) if found else errno.ENOSPC
+            if code not in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+                raise
+            raise OSError(
+                code,
+                f"no space for a demo storage of {capacity} frames: {err}",
+                str(self._storage_path(name)),
+            ) from err
+        except OSError:
+            shutil.rmtree(self._storage_path(name), ignore_errors=True)
+            raise
         rows["episode"].fill_(-1)  # marks unwritten rows (partial-tail detection)
         return name, rows
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ac2vla_rl.cli import parse_options as parse_options_of
+from ac2vla_rl.cli import run_cli
 from ac2vla_rl.demos import collect_demos
 from ac2vla_rl.envs.tasks import task_names
 
@@ -95,4 +96,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ac2vla_rl.cli import parse_options
+from ac2vla_rl.cli import parse_options, run_cli
 from ac2vla_rl.distill import DistillOptions, distill
 from ac2vla_rl.distill.report import compare_closed_loop, record_episodes, write_report
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
@@ -91,4 +91,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 import ac2vla_rl
-from ac2vla_rl.cli import explicit_options, parse_options
+from ac2vla_rl.cli import explicit_options, parse_options, run_cli
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
 from ac2vla_rl.models.routing import RoutingConfig
@@ -121,4 +121,4 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

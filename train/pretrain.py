@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from ac2vla_rl.bc import BCDataset, BCOptions, train_bc
-from ac2vla_rl.cli import parse_options
+from ac2vla_rl.cli import parse_options, run_cli
 from ac2vla_rl.models import VLAConfig
 from ac2vla_rl.models.cache import vision_pool_stats
 from ac2vla_rl.models.checkpoint import load_checkpoint
@@ -113,4 +113,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

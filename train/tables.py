@@ -23,7 +23,7 @@ from __future__ import annotations
 import shlex
 import sys
 
-from ac2vla_rl.cli import parse_options
+from ac2vla_rl.cli import parse_options, run_cli
 from ac2vla_rl.eval.suite import SuiteOptions, results_markdown, run_suite
 
 
@@ -37,4 +37,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

@@ -41,9 +41,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
 import ac2vla_rl
+from ac2vla_rl.diskspace import check_free_space
 from ac2vla_rl.distill.gather import (
     CACHE_AVAILABLE,
     CUE,
@@ -74,6 +75,7 @@ from ac2vla_rl.models.config import dataclass_from_dict
 from ac2vla_rl.models.router import RouterConfig
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy.routed import RoutedVLAPolicy
+from ac2vla_rl.safe_load import load_tensordict_folder
 
 __all__ = [
     "TRAIN_ONLY",
@@ -466,12 +468,23 @@ def _save_round(frames: TensorDictBase, folder: Path) -> None:
     tmp = folder.with_name(folder.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
+    check_free_space(folder.parent, frames.bytes(), what="a stored round")  # not SIGBUS later
     frames.memmap(tmp)
     os.replace(tmp, folder)
 
 
 def _load_round(folder: Path) -> TensorDictBase:
-    return TensorDict.load_memmap(folder).clone()
+    return load_tensordict_folder(folder, what="stored distillation round").clone()
+
+
+def _extend(buffer, data: TensorDictBase, scratch: Path, max_frames: int) -> None:
+    """``buffer.extend(data)``; before its memmap storage is laid out (the first extend), check
+    the scratch folder's disk has room for all ``max_frames`` frames (an ``OSError`` now, not a
+    ``SIGBUS`` once the disk fills)."""
+    if len(buffer) == 0 and data.shape[0]:
+        per_frame = data.bytes() / data.shape[0]
+        check_free_space(scratch, int(per_frame * max_frames), what="the replay buffer")
+    buffer.extend(data)
 
 
 def _checkpoint(path: Path, policy, optimizer, step: int, round_done: int, opts, history) -> None:
@@ -553,7 +566,7 @@ def distill(opts: DistillOptions) -> DistillResult:
         shutil.rmtree(scratch)
     buffer = make_replay_buffer(max_frames, opts.batch_pairs, scratch_dir=scratch)
     for data in stored:
-        buffer.extend(data)
+        _extend(buffer, data, scratch, max_frames)
     per_round = opts.steps_per_round
     for r in range(opts.rounds):
         folder = rounds_dir / f"round_{r:03d}"
@@ -564,7 +577,7 @@ def distill(opts: DistillOptions) -> DistillResult:
                 frames = _gather(policy, opts, r, image_size)
                 _save_round(frames, folder)
             _barrier(world)
-        buffer.extend(_load_round(folder))
+        _extend(buffer, _load_round(folder), scratch, max_frames)
         if r < rounds_trained:
             continue
         bar = None

@@ -15,6 +15,7 @@ import time
 
 import torch
 
+from ac2vla_rl.cli import run_cli
 from ac2vla_rl.envs import TASKS, RobosuiteEnv
 
 
@@ -49,4 +50,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

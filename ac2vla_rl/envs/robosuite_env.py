@@ -329,7 +329,10 @@ class RobosuiteWrapper(_EnvWrapper):
                 f"action has dtype {action.dtype}; expected a floating-point dtype (torch.float32)"
             )
         if not np.isfinite(array).all():
-            raise ValueError(f"action contains NaN or inf: {array.tolist()}")
+            raise ValueError(
+                f"action contains NaN or inf: {array.tolist()}; accepted: finite values "
+                "(robosuite's controller clips them to [-1, 1])"
+            )
         return array.astype(np.float64)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -28,6 +28,7 @@ Examples:
 
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from collections.abc import Iterable
@@ -97,13 +98,17 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save`` to a temporary file in the same folder, then ``os.replace`` it onto ``path``.
 
     A reader never sees a half-written file, and an interrupted save leaves the old one intact.
+    A full disk raises ``OSError`` (``ENOSPC``/``EFBIG``) with the old file intact and no
+    temporary file left.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        blob = io.BytesIO()  # serialised first: a full disk then fails as a plain OSError
+        torch.save(obj, blob)
         with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
+            f.write(blob.getbuffer())
             f.flush()
             os.fsync(f.fileno())
         umask = os.umask(0)
@@ -114,6 +119,11 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _first_line(err: BaseException, limit: int = 160) -> str:
+    text = (str(err).strip().splitlines() or [""])[0]
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def read_checkpoint(
@@ -132,13 +142,16 @@ def read_checkpoint(
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint file at {str(path)!r}")
+        raise FileNotFoundError(
+            f"no checkpoint file at {str(path)!r} (accepted: a file written by "
+            "train/pretrain.py or train/distill.py)"
+        )
     try:
         data = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
         raise ValueError(
             f"{str(path)!r} is not a readable torch checkpoint (corrupt or truncated?): "
-            f"{type(err).__name__}: {err}"
+            f"{type(err).__name__}: {_first_line(err)}"
         ) from err
     if not isinstance(data, dict):
         raise ValueError(f"{str(path)!r} holds a {type(data).__name__}, not a checkpoint dict")

@@ -13,7 +13,8 @@ routed policy (``--mode routed|cache|tokens|layers``, with ``--router``) in clos
 the recording (``--spawn`` opens a viewer instead). Several ``--mode`` values go into one
 recording, one viewer tab and entity-path prefix each. ``FILE`` replays a stored rollout: a
 memmapped TensorDict folder (``td.memmap(folder)``, or the folder ``--save-rollouts`` writes, one
-sub-folder per mode) or a ``torch.save``'d TensorDict ``.pt`` file (unpickled: trusted files only);
+sub-folder per mode) or a ``torch.save``'d TensorDict ``.pt`` file (read with
+``weights_only=True``: pickled payloads are refused);
 it writes ``FILE.rrd`` unless ``--out`` or ``--spawn`` is given.
 """
 
@@ -25,7 +26,7 @@ from dataclasses import dataclass, field
 import torch
 
 import ac2vla_rl
-from ac2vla_rl.cli import explicit_options, parse_options
+from ac2vla_rl.cli import explicit_options, parse_options, run_cli
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy.routed import resolve_router
 
@@ -136,4 +137,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)

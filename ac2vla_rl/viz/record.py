@@ -10,9 +10,9 @@ What ``python -m ac2vla_rl.viz`` runs (see :mod:`ac2vla_rl.viz.__main__`):
   viewer tab per mode when there are several; episode ``i`` of every mode starts at the same
   ``step``, with the same seed);
 - :func:`save_rollout` / :func:`load_rollout` / :func:`replay`: a rollout stored as a memory-mapped
-  TensorDict folder (``td.memmap(folder)``, read with ``TensorDict.load_memmap``; a folder of such
-  folders holds one per method) or a ``torch.save``'d TensorDict file (``.pt``, unpickled: open
-  only files you trust), logged again with :func:`~ac2vla_rl.viz.log_rollout`.
+  TensorDict folder (``td.memmap(folder)``; a folder of such folders holds one per method) or a
+  ``torch.save``'d TensorDict file (``.pt``), both read without unpickling anything
+  (:mod:`ac2vla_rl.safe_load`), logged again with :func:`~ac2vla_rl.viz.log_rollout`.
 
 Examples:
     >>> import os, tempfile, torch
@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
@@ -45,6 +45,7 @@ from torchrl.envs.utils import step_mdp
 import ac2vla_rl
 from ac2vla_rl.models.routing import AXES, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
+from ac2vla_rl.safe_load import load_tensordict_file, load_tensordict_folder
 from ac2vla_rl.viz.rerun import RerunLogger, close_recording, log_rollout, open_recording
 
 __all__ = [
@@ -296,22 +297,23 @@ def load_rollout(path: str | os.PathLike) -> dict[str, TensorDictBase]:
 
     Accepted: a memmapped TensorDict folder (``td.memmap(folder)``; method ``"rollout"``), a
     folder of such folders (one per method, named after it; what :func:`record` writes with
-    ``save_rollouts``), or a ``torch.save``'d TensorDict file (``.pt``/``.pth``; unpickled, so
-    only files you trust).
+    ``save_rollouts``), or a ``torch.save``'d TensorDict file (``.pt``/``.pth``, read with ``weights_only=True``).
+    Nothing is unpickled (:mod:`ac2vla_rl.safe_load`).
 
     Raises:
         FileNotFoundError: nothing at ``path``.
-        ValueError: neither a memmapped TensorDict folder, a folder of them, nor a TensorDict file.
+        ValueError: neither a memmapped TensorDict folder, a folder of them, nor a TensorDict
+            file; or it holds pickled data or objects other than tensors and TensorDicts.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no rollout at {str(path)!r}")
     if path.is_dir():
         if (path / "meta.json").exists():
-            return {"rollout": TensorDict.load_memmap(path)}
+            return {"rollout": load_tensordict_folder(path, what="stored rollout")}
         subs = sorted(p for p in path.iterdir() if (p / "meta.json").exists())
         if subs:
-            return {p.name: TensorDict.load_memmap(p) for p in subs}
+            return {p.name: load_tensordict_folder(p, what="stored rollout") for p in subs}
         raise ValueError(
             f"{str(path)!r} is neither a memmapped TensorDict folder (td.memmap(folder), with a "
             "meta.json) nor a folder of them (one per method)"
@@ -321,10 +323,7 @@ def load_rollout(path: str | os.PathLike) -> dict[str, TensorDictBase]:
             f"{str(path)!r}: accepted rollout files are memmapped TensorDict folders or "
             "torch.save'd TensorDicts ending in .pt or .pth"
         )
-    data = torch.load(path, weights_only=False)
-    if not isinstance(data, TensorDictBase):
-        raise ValueError(f"{str(path)!r} holds a {type(data).__name__}, not a TensorDict rollout")
-    return {"rollout": data}
+    return {"rollout": load_tensordict_file(path, what="rollout file")}
 
 
 def default_replay_out(path: str | os.PathLike) -> Path:
