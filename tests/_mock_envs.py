@@ -9,6 +9,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data.tensor_specs import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+__all__ = ["SceneEnv", "VectorActionEnv", "make_scene_env", "make_vector_env"]
+
 
 class VectorActionEnv(EnvBase):
     """A batched env whose envs have their own fixed episode length.
@@ -131,4 +133,113 @@ def make_vector_env(
         env.append_transform(ActionContextTransform())
     if cache is not None:
         env.append_transform(CognitionCacheTransform(slots=cache[0], feature_dim=cache[1]))
+    return env
+
+
+class SceneEnv(EnvBase):
+    """Batched env of VLA observations whose image is fixed within an episode and changes at
+    each reset.
+
+    ``scene`` ``[B, 1]`` counts resets of each env. Env ``i``'s episodes last ``lengths[i]``
+    steps, or, with ``max_length``, a length drawn from 1..``max_length`` at each reset (random
+    partial resets). The image is seeded by the scene number (modulo ``images`` when given), so
+    two envs, or two episodes of one env, can show the same image: a cache that leaked across
+    a reset or between envs would hit there.
+    """
+
+    def __init__(
+        self,
+        lengths: Sequence[int] = (3, 5),
+        *,
+        max_length: int | None = None,
+        images: int | None = None,
+        image_size: int = 84,
+        seed: int = 0,
+    ):
+        super().__init__(batch_size=torch.Size([len(lengths)]))
+        b = len(lengths)
+        self.lengths = torch.tensor(lengths)
+        self.max_length, self.images, self.image_size = max_length, images, image_size
+        self._gen = torch.Generator().manual_seed(seed)
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, (b, 3, image_size, image_size), dtype=torch.uint8),
+            proprio=Unbounded((b, 9)),
+            task_id=Categorical(4, (b, 1), dtype=torch.long),
+            scene=Unbounded((b, 1), dtype=torch.long),
+            shape=(b,),
+        )
+        self.action_spec = Bounded(-1, 1, (b, 7))
+        self.reward_spec = Unbounded((b, 1))
+        self._t = torch.zeros(b, dtype=torch.long)
+        self._scene = torch.zeros(b, dtype=torch.long)
+
+    def _image(self, scene: torch.Tensor) -> torch.Tensor:
+        seeds = scene % self.images if self.images else scene
+        gens = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        size = (3, self.image_size, self.image_size)
+        return torch.stack(
+            [torch.randint(0, 256, size, generator=g, dtype=torch.uint8) for g in gens]
+        )
+
+    def _obs(self):
+        b = self.batch_size[0]
+        return {
+            "pixels": self._image(self._scene),
+            "proprio": torch.zeros(b, 9),
+            "task_id": torch.zeros(b, 1, dtype=torch.long),
+            "scene": self._scene[:, None].clone(),
+        }
+
+    def _reset(self, td):
+        b = self.batch_size[0]
+        reset = (
+            torch.ones(b, dtype=torch.bool)
+            if td is None or "_reset" not in td.keys()
+            else td["_reset"].reshape(b)
+        )
+        if self.max_length is not None:
+            drawn = torch.randint(1, self.max_length + 1, (b,), generator=self._gen)
+            self.lengths = torch.where(reset, drawn, self.lengths)
+        self._scene = torch.where(reset, self._scene + 1, self._scene)
+        self._t = torch.where(reset, torch.zeros_like(self._t), self._t)
+        out = self._obs()
+        out["done"] = torch.zeros(b, 1, dtype=torch.bool)
+        out["terminated"] = torch.zeros(b, 1, dtype=torch.bool)
+        return TensorDict(out, self.batch_size)
+
+    def _step(self, td):
+        b = self.batch_size[0]
+        self._t += 1
+        done = (self._t >= self.lengths)[:, None]
+        out = self._obs()
+        out.update(reward=torch.zeros(b, 1), done=done, terminated=done.clone())
+        return TensorDict(out, self.batch_size)
+
+    def _set_seed(self, seed):
+        if seed is not None:
+            self._gen.manual_seed(seed)
+        return seed
+
+
+def make_scene_env(
+    batch: int, *, max_length: int, images: int, image_size: int, seed: int, cache: tuple
+) -> EnvBase:
+    """A :class:`SceneEnv` of ``batch`` envs with random episode lengths, the action context
+    (``StepCounter`` + ``ActionContextTransform``) and a cognition cache
+    (``cache = (slots, feature_dim, chunk_shape)``): a worker of a ``ParallelEnv`` of routed
+    policies (picklable through ``functools.partial``)."""
+    from torchrl.envs import TransformedEnv
+
+    from ac2vla_rl.transforms import ActionContextTransform, CognitionCacheTransform
+
+    env = TransformedEnv(
+        SceneEnv(
+            [1] * batch, max_length=max_length, images=images, image_size=image_size, seed=seed
+        )
+    )
+    env.append_transform(ActionContextTransform.with_step_counter(env))
+    slots, dim, chunk_shape = cache
+    env.append_transform(
+        CognitionCacheTransform(slots=slots, feature_dim=dim, chunk_shape=tuple(chunk_shape))
+    )
     return env

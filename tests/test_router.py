@@ -8,8 +8,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
-from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase, TransformedEnv
 
 from ac2vla_rl.models import Backbone, DenseVLA, VLAConfig
 from ac2vla_rl.models.cache import (
@@ -28,7 +26,6 @@ from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, pool_vision
 from ac2vla_rl.models.routing import METHODS, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
-from ac2vla_rl.transforms import ActionContextTransform
 
 CACHE = ("z", "key", "valid", "age", "hits", "requests", "chunk")
 TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
@@ -575,98 +572,6 @@ def test_cache_key_joins_quantised_delta_and_vision_hash():
     assert key[:, 0].tolist() == [0, 2, 7]
     assert torch.equal(key[:, 1], vision_hash(v, proj))
     assert bool((key[:, 1] >= 0).all())
-
-
-# -- closed loop through TorchRL envs: no hit crosses an env or an episode --------------
-class SceneEnv(EnvBase):
-    """Batched env whose image is fixed within an episode and changes at each reset.
-
-    ``scene`` ``[B, 1]`` counts resets of each env; env ``i``'s episodes last
-    ``lengths[i]`` steps. Two envs show the same image for the same scene number.
-    """
-
-    def __init__(self, lengths=(3, 5)):
-        super().__init__(batch_size=torch.Size([len(lengths)]))
-        b = len(lengths)
-        self.lengths = torch.tensor(lengths)
-        self.observation_spec = Composite(
-            pixels=Bounded(0, 255, (b, 3, 84, 84), dtype=torch.uint8),
-            proprio=Unbounded((b, 9)),
-            task_id=Categorical(4, (b, 1), dtype=torch.long),
-            scene=Unbounded((b, 1), dtype=torch.long),
-            shape=(b,),
-        )
-        self.action_spec = Bounded(-1, 1, (b, 7))
-        self.reward_spec = Unbounded((b, 1))
-        self._t = torch.zeros(b, dtype=torch.long)
-        self._scene = torch.zeros(b, dtype=torch.long)
-
-    def _image(self, scene: torch.Tensor) -> torch.Tensor:
-        gens = [torch.Generator().manual_seed(int(s)) for s in scene]
-        return torch.stack(
-            [torch.randint(0, 256, (3, 84, 84), generator=g, dtype=torch.uint8) for g in gens]
-        )
-
-    def _obs(self):
-        b = self.batch_size[0]
-        return {
-            "pixels": self._image(self._scene),
-            "proprio": torch.zeros(b, 9),
-            "task_id": torch.zeros(b, 1, dtype=torch.long),
-            "scene": self._scene[:, None].clone(),
-        }
-
-    def _reset(self, td):
-        b = self.batch_size[0]
-        reset = (
-            torch.ones(b, dtype=torch.bool)
-            if td is None or "_reset" not in td.keys()
-            else td["_reset"].reshape(b)
-        )
-        self._scene = torch.where(reset, self._scene + 1, self._scene)
-        self._t = torch.where(reset, torch.zeros_like(self._t), self._t)
-        out = self._obs()
-        out["done"] = torch.zeros(b, 1, dtype=torch.bool)
-        out["terminated"] = torch.zeros(b, 1, dtype=torch.bool)
-        return TensorDict(out, self.batch_size)
-
-    def _step(self, td):
-        b = self.batch_size[0]
-        self._t += 1
-        done = (self._t >= self.lengths)[:, None]
-        out = self._obs()
-        out.update(reward=torch.zeros(b, 1), done=done, terminated=done.clone())
-        return TensorDict(out, self.batch_size)
-
-    def _set_seed(self, seed):
-        return seed
-
-
-def test_closed_loop_hits_stay_within_their_env_and_episode():
-    teacher = tiny_teacher()
-    pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
-    env = TransformedEnv(SceneEnv((3, 5)))
-    env.append_transform(ActionContextTransform.with_step_counter(env))
-    env.append_transform(pol.cache_transform())
-    td = env.rollout(14, pol, break_when_any_done=False)
-    hit = td["route", "cache_hit"][..., 0]  # [B, T]
-    scene = td["scene"][..., 0]
-    step = td["step_count"][..., 0]
-    assert hit.any()
-    # the first step of every episode is a miss: nothing survives a reset
-    assert not hit[step == 0].any()
-    # each step's cache holds only what this env wrote earlier in this episode
-    valid_in = td["cache", "valid"]  # [B, T, K]
-    wrote = td["route", "cache_request"][..., 0] & ~hit
-    for b in range(2):
-        for t in range(td.shape[1]):
-            episode = (scene[b, :t] == scene[b, t]) & (step[b, :t] < step[b, t])
-            assert int(valid_in[b, t].sum()) <= int((wrote[b, :t] & episode).sum()), (b, t)
-            if hit[b, t]:
-                assert (wrote[b, :t] & episode).any(), (b, t)
-    # env 1 enters scene 2 at t=5, after env 0 cached scene 2 at t=3: still a miss
-    t5 = int(((scene[1] == 2) & (step[1] == 0)).nonzero()[0])
-    assert t5 == 5 and bool(wrote[0, 3]) and not bool(hit[1, t5])
 
 
 def test_hash_is_stable_under_tiny_noise_and_differs_between_scenes():
