@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 from collections.abc import Iterator
 from functools import partial
@@ -38,13 +39,18 @@ __all__ = [
     "RobosuiteEnv",
     "RobosuiteWrapper",
     "make_env",
+    "physics_instability",
 ]
+
+logger = logging.getLogger(__name__)
 
 #: Accepted ``image_size`` values (inclusive).
 IMAGE_SIZE_RANGE = (16, 512)
 #: robosuite observables concatenated, in order, into ``proprio``.
 PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 WRIST_CAMERA = "robot0_eye_in_hand"
+#: robosuite observables the env reads into its state entries (checked for NaN/inf every step)
+STATE_KEYS = (*PROPRIO_KEYS, "object-state")
 
 
 def _below_error(record: logging.LogRecord) -> bool:
@@ -93,7 +99,10 @@ class RobosuiteWrapper(_EnvWrapper):
       ``object_state`` float32 (robosuite's privileged ``object-state``, for scripted experts),
       ``task_id`` int64 ``[1]``, ``success`` bool ``[1]``;
     - out: ``reward`` float32 ``[1]`` (robosuite's), ``done``, ``terminated`` (success, when
-      ``terminate_on_success``), ``truncated`` (``horizon`` reached) bool ``[1]``;
+      ``terminate_on_success``), ``truncated`` (``horizon`` reached, or the physics blew up:
+      a MuJoCo instability warning or NaN/inf in the state, logged as a warning on the
+      ``ac2vla_rl.envs.robosuite_env`` logger and counted in ``unstable_episodes``; that
+      step's reward is 0, its success False and its observation made finite) bool ``[1]``;
     - in: ``action`` float32 ``[A]`` in ``[-1, 1]`` (OSC_POSE deltas and gripper for one arm).
 
     Args:
@@ -159,6 +168,8 @@ class RobosuiteWrapper(_EnvWrapper):
         self.fast_render = bool(fast_render)
         self._elapsed = 0
         self._rng = np.random.default_rng()
+        #: episodes this env ended early because the physics blew up (see physics_instability)
+        self.unstable_episodes = 0
         super().__init__(**kwargs)
 
     # -- _EnvWrapper hooks -------------------------------------------------------------------
@@ -338,11 +349,17 @@ class RobosuiteWrapper(_EnvWrapper):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get("action"))
         self._make_gl_current()
+        before = self._instability_counts()
         obs, reward, _, _ = self._env.step(action)
         self._elapsed += 1
-        success = bool(self._env._check_success())
+        unstable = physics_instability(before, self._instability_counts(), obs)
+        if unstable is not None:
+            self._end_unstable_episode(unstable, obs)
+            reward, success = 0.0, False
+        else:
+            success = bool(self._env._check_success())
         terminated = success and self.terminate_on_success
-        truncated = (not terminated) and self._elapsed >= self.horizon
+        truncated = (not terminated) and (self._elapsed >= self.horizon or unstable is not None)
         extra = {
             "reward": torch.from_numpy(np.array([reward], dtype=np.float32)),
             "terminated": torch.from_numpy(np.array([terminated])),
@@ -351,6 +368,24 @@ class RobosuiteWrapper(_EnvWrapper):
         }
         return self._read_obs(obs, success, extra)
 
+    def _instability_counts(self) -> tuple[int, ...]:
+        number = self._env.sim.data._data.warning.number  # [mjNWARNING] counts
+        return tuple(int(number[i]) for i in _instability_indices())
+
+    def _end_unstable_episode(self, reason: str, obs: dict[str, Any]) -> None:
+        """Log why, count it, and make the observation finite: the episode ends here as
+        truncated (the policy never acts on this observation; stored data stays finite)."""
+        self.unstable_episodes += 1
+        logger.warning(
+            "%s: physics unstable at step %d (%s); the episode ends as truncated",
+            self.task.name,
+            self._elapsed,
+            reason,
+        )
+        for key in STATE_KEYS:
+            if key in obs:
+                obs[key] = np.nan_to_num(obs[key], nan=0.0, posinf=0.0, neginf=0.0)
+
     def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
         # TorchRL's version reshapes the reward and fills in missing done entries, looking up
         # specs at every step; :meth:`_step` already writes the reward and all three done
@@ -358,6 +393,51 @@ class RobosuiteWrapper(_EnvWrapper):
         if self.run_type_checks:
             return super()._step_proc_data(next_tensordict_out)
         return next_tensordict_out
+
+
+#: MuJoCo's warnings that mean the simulation blew up (it then resets the state to qpos0
+#: silently, so the robot and objects would teleport mid-episode)
+_INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC")
+
+
+@functools.cache
+def _instability_indices() -> tuple[int, ...]:
+    import mujoco
+
+    return tuple(int(getattr(mujoco.mjtWarning, name)) for name in _INSTABILITY_WARNINGS)
+
+
+def physics_instability(
+    before: tuple[int, ...], after: tuple[int, ...], obs: dict[str, Any]
+) -> str | None:
+    """Why a physics step is unstable, or None: a MuJoCo instability warning raised during the
+    step (``before``/``after``: the counts of :data:`_INSTABILITY_WARNINGS`), or NaN/inf in one
+    of the state observables the env reads (:data:`STATE_KEYS`).
+
+    Examples:
+        >>> import numpy as np
+        >>> from ac2vla_rl.envs.robosuite_env import physics_instability
+        >>> physics_instability((0, 0, 0), (0, 1, 0), {}) is not None
+        True
+        >>> physics_instability((0, 0, 0), (0, 0, 0), {"robot0_eef_pos": np.array([np.nan])})
+        'NaN or inf in robot0_eef_pos'
+        >>> physics_instability((0, 0, 0), (0, 0, 0), {"robot0_eef_pos": np.zeros(3)}) is None
+        True
+    """
+    raised = [
+        name.removeprefix("mjWARN_")
+        for name, b, a in zip(_INSTABILITY_WARNINGS, before, after, strict=True)
+        if a > b
+    ]
+    if raised:
+        return (
+            "MuJoCo warning " + ", ".join(raised) + " (MuJoCo reset the state to its initial pose)"
+        )
+    for key in STATE_KEYS:
+        value = obs.get(key)
+        if value is not None and not np.isfinite(value).all():
+            return f"NaN or inf in {key}"
+    return None
 
 
 class _RobosuiteEnvMeta(_EnvPostInit):
