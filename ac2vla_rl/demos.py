@@ -48,6 +48,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import itertools
 import json
 import logging
 import math
@@ -584,7 +585,9 @@ def _expert_env(
 
 
 def _run_seed(seed: int, task: str, attempts: int) -> int:
-    """Env seed of a collection run: differs per task and per resumed run (fresh episodes)."""
+    """Env seed of episode attempt number ``attempts`` of ``task`` (one process), or of a
+    multi-worker run starting there: a function of the seed, the task and the attempt count
+    alone, so a resumed collection draws the episodes an uninterrupted one would have."""
     digest = hashlib.blake2b(f"{seed}/{task}/{attempts}".encode(), digest_size=4).digest()
     return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
@@ -597,10 +600,17 @@ def _episodes(
     workers: int,
     seed: int,
     noise: float,
-    run_seed: int,
+    first_attempt: int,
     env_kwargs: dict[str, Any],
 ) -> Iterable[TensorDictBase]:
-    """Complete expert trajectories of ``task`` from a TorchRL collector, one at a time."""
+    """Complete expert trajectories of ``task`` from a TorchRL collector, one at a time.
+
+    With one worker, attempt ``first_attempt + i`` starts from a reset seeded
+    ``_run_seed(seed, task, first_attempt + i)`` (the expert's noise follows from the reset
+    state): episode ``k`` of a task is the same whether the collection ran through or was
+    killed and resumed. With several workers the envs are seeded once, from ``first_attempt``,
+    and then reset themselves, so a resumed run draws fresh episodes.
+    """
     from torchrl.collectors import Collector, MultiSyncCollector
 
     from ac2vla_rl.envs.experts import ScriptedExpert
@@ -614,7 +624,9 @@ def _episodes(
         auto_register_policy_transforms=False,
     )
     if workers == 1:
-        collector = Collector(env_fn, policy, frames_per_batch=64, **common)
+        # polled a step at a time, so that nothing runs past an episode's end before the next
+        # one's seeded reset
+        collector = Collector(env_fn, policy, frames_per_batch=1, **common)
     else:
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
@@ -628,9 +640,12 @@ def _episodes(
             **common,
         )
     try:
-        collector.set_seed(run_seed)
-        for batch in collector:
-            yield batch.reshape(-1)
+        batches = iter(collector)
+        for attempt in itertools.count(first_attempt):
+            if workers == 1 or attempt == first_attempt:
+                collector.set_seed(_run_seed(seed, task, attempt))
+                collector.reset()  # the collector reset its env before it was seeded
+            yield next(batches).reshape(-1)
     finally:
         collector.shutdown()
 
@@ -727,7 +742,7 @@ def collect_demos(
                     workers=workers,
                     seed=seed,
                     noise=noise,
-                    run_seed=_run_seed(seed, task, sink.counts(task)["attempts"]),
+                    first_attempt=sink.counts(task)["attempts"],
                     env_kwargs=dict(env_kwargs or {}),
                 )
                 _collect_task(task, trajectories, sink, run, bar)

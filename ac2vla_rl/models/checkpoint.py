@@ -28,6 +28,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import tempfile
@@ -99,7 +100,8 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
 
     A reader never sees a half-written file, and an interrupted save leaves the old one intact.
     A full disk raises ``OSError`` (``ENOSPC``/``EFBIG``) with the old file intact and no
-    temporary file left.
+    temporary file left; temporary files that a killed writer left beside ``path`` are removed
+    by the next save.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -115,6 +117,9 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make checkpoints private
         os.replace(tmp, path)
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):  # left by a killed writer
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
