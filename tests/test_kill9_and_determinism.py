@@ -7,10 +7,11 @@ The pipeline is ``train/collect.py`` -> ``train/pretrain.py`` -> ``train/distill
    and metrics are equal): determinism;
 2. a third run is killed with SIGKILL 5 times, each at a random time 0-1 s after that run
    first wrote to its output (so each restart makes progress before it dies; for
-   ``evaluate.py``, which starts over on a rerun, at a random time within the reference run's
-   duration; seeded, the seed is in the test output), and restarted each time; after every kill every file in the output
-   is readable (checkpoints with ``torch.load(weights_only=True)``, JSON, memmapped folders,
-   the demo store); the final restart completes and its result equals the uninterrupted run's.
+   ``evaluate.py``, which starts over on a rerun and writes at its end, at a random time
+   within 30-85% of the time the reference run took to write; seeded, the seed is in the test
+   output), and restarted each time; after every kill every file in the output is readable
+   (checkpoints with ``torch.load(weights_only=True)``, JSON, memmapped folders, the demo
+   store); the final restart completes and its result equals the uninterrupted run's.
 
 A kill that comes after the restarted run already finished counts as no kill; the test asserts
 at least 3 of the 5 killed a running process.
@@ -190,11 +191,12 @@ def work(tmp_path_factory):
 def _three_runs(work: Path, name: str, make_cmd, watch_name: str, rng, starts_over=False):
     """Runs ``a`` and ``b`` uninterrupted and ``c`` killed; returns their folders and kills.
     ``starts_over``: the script redoes everything on a rerun (kill times are then drawn from
-    the reference run's whole duration)."""
+    30-85% of the time the reference run took to first write its output)."""
     folders = {run: work / f"{name}_{run}" for run in "abc"}
     first, total = _run(make_cmd(folders["a"]), folders["a"] / watch_name)
     _run(make_cmd(folders["b"]), folders["b"] / watch_name)
-    window = (0.5 * first, 0.95 * total) if starts_over else None
+    # a script that starts over writes its output at its end: kill before that
+    window = (0.3 * first, 0.85 * first) if starts_over else None
     kills = _killed_chain(make_cmd(folders["c"]), folders["c"], rng, window)
     print(f"{name}: reference {total:.1f} s (first write at {first:.1f} s), {kills} kills")
     assert kills >= 3, f"only {kills} of {KILLS} kills landed while {name} was running"
