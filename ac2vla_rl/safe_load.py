@@ -57,8 +57,8 @@ def load_tensordict_folder(
         what: what the folder is, for the error message (e.g. ``"demo store"``).
 
     Raises:
-        ValueError: the folder holds pickled data (an ``other.pickle`` anywhere inside), or
-            TensorDict refuses it for that reason.
+        ValueError: the folder holds pickled data (an ``other.pickle`` anywhere inside, which
+            ``allow_pickle=False`` would also refuse, as a ``RuntimeError``).
     """
     folder = Path(folder)
     pickled = _pickle_files(folder)
@@ -68,14 +68,7 @@ def load_tensordict_folder(
             "since unpickling can execute code. This project stores tensors, numbers and "
             "strings only: rewrite the folder from its tensors, or delete it"
         )
-    try:
-        return TensorDict.load_memmap(folder, mode=mode, allow_pickle=False)
-    except RuntimeError as err:
-        if "pickle" not in str(err).lower():
-            raise
-        raise ValueError(
-            f"the {what} in {str(folder)!r} holds pickled data; refused: {err}"
-        ) from err
+    return TensorDict.load_memmap(folder, mode=mode, allow_pickle=False)
 
 
 def load_tensordict_file(

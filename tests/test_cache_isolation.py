@@ -42,14 +42,20 @@ def assert_hits_stay_in_their_episode(td: TensorDictBase) -> dict[str, int]:
     return {"hits": int(hit.sum()), "episodes": episodes, "steps": hit.numel()}
 
 
-@pytest.mark.reliability
-def test_closed_loop_hits_stay_within_their_env_and_episode():
-    teacher = tiny_teacher()
-    pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
+@pytest.fixture(scope="module")
+def scene_rollout() -> TensorDictBase:
+    """14 steps of two ``SceneEnv``s (episodes of 3 and 5 steps) under a routed policy that
+    requests reuse at every step."""
+    pol = RoutedVLAPolicy(tiny_teacher(), mode="cache", tau_cache=0.0, seed=0)
     env = TransformedEnv(SceneEnv((3, 5)))
     env.append_transform(ActionContextTransform.with_step_counter(env))
     env.append_transform(pol.cache_transform())
-    td = env.rollout(14, pol, break_when_any_done=False)
+    return env.rollout(14, pol, break_when_any_done=False)
+
+
+@pytest.mark.reliability
+def test_closed_loop_hits_stay_within_their_env_and_episode(scene_rollout):
+    td = scene_rollout
     counts = assert_hits_stay_in_their_episode(td)
     assert counts["hits"] > 0
     hit, scene, step = td["route", "cache_hit"][..., 0], td["scene"][..., 0], td["step_count"]
@@ -60,13 +66,8 @@ def test_closed_loop_hits_stay_within_their_env_and_episode():
 
 
 @pytest.mark.reliability
-def test_the_check_catches_hits_across_a_reset_or_from_another_env():
-    teacher = tiny_teacher()
-    pol = RoutedVLAPolicy(teacher, mode="cache", tau_cache=0.0, seed=0)
-    env = TransformedEnv(SceneEnv((3, 5)))
-    env.append_transform(ActionContextTransform.with_step_counter(env))
-    env.append_transform(pol.cache_transform())
-    td = env.rollout(14, pol, break_when_any_done=False)
+def test_the_check_catches_hits_across_a_reset_or_from_another_env(scene_rollout):
+    td = scene_rollout
     assert_hits_stay_in_their_episode(td)
     step = td["step_count"][..., 0]
     leaked = td.clone()  # a hit on the first step of env 1's second episode

@@ -58,32 +58,26 @@ def _temp(path: Path) -> bool:
     return any(part.endswith(".tmp") or part.startswith(".") for part in path.parts[-3:])
 
 
-def assert_all_readable(root: Path) -> int:
-    """Every non-temporary file under ``root`` reads back; returns how many were read."""
-    read = 0
+def assert_all_readable(root: Path) -> None:
+    """Every non-temporary file under ``root`` reads back: memmapped folders without pickle,
+    ``.pt`` files with ``weights_only=True``, JSON, and each demo store (its ``demos.json``'s
+    folder) opened read-only."""
     if not root.exists():
-        return 0
+        return
     for meta in root.rglob("meta.json"):
         folder = meta.parent
         if _temp(folder) or (folder.parent / "meta.json").exists():
-            continue  # a temporary folder, or a sub-TensorDict of one read below
+            continue  # a temporary folder, or a sub-TensorDict of one read here
         load_tensordict_folder(folder)
-        read += 1
     for path in root.rglob("*"):
         if not path.is_file() or _temp(path):
             continue
         if path.suffix == ".pt":
             torch.load(path, weights_only=True, map_location="cpu")
-            read += 1
         elif path.suffix == ".json" and path.name != "meta.json":
             json.loads(path.read_text())
-            read += 1
-        elif path.name == "demos.json":
-            DemoStore(path.parent, readonly=True)
-    if (root / "demos.json").exists():
-        DemoStore(root, readonly=True)
-        read += 1
-    return read
+            if path.name == "demos.json":
+                DemoStore(path.parent, readonly=True)
 
 
 def _run(cmd: list[str], watch: Path, timeout: float = 600) -> tuple[float, float]:
