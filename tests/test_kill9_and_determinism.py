@@ -99,8 +99,16 @@ def _run(cmd: list[str], watch: Path, timeout: float = 600) -> tuple[float, floa
 
 
 def _newest_write(root: Path) -> float:
-    times = [p.stat().st_mtime for p in root.rglob("*") if p.is_file()] if root.exists() else []
-    return max(times, default=0.0)
+    """The newest file modification time under ``root``, while a script writes and deletes
+    there (files and folders that vanish during the walk are skipped)."""
+    newest = 0.0
+    for folder, _, files in os.walk(root):
+        for name in files:
+            try:
+                newest = max(newest, os.stat(os.path.join(folder, name)).st_mtime)
+            except FileNotFoundError:
+                pass
+    return newest
 
 
 def _killed_chain(
