@@ -171,7 +171,8 @@ def test_the_budget_term_trains_the_budget_head_and_train_only_freezes_the_rest(
         assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in others)
 
 
-def test_compiled_policy_with_the_budget_gate_equals_eager_in_float64():
+def test_compiled_policy_with_the_budget_gate_equals_eager_in_float64(dynamo_only):
+    # the compiled path's routing logic with the budget gate (its kernels: tests/test_compiled.py)
     from tests.test_compiled import frames as compiled_frames
     from tests.test_compiled import rollout, teacher
 
@@ -194,8 +195,12 @@ def test_compiled_policy_with_the_budget_gate_equals_eager_in_float64():
     probe, eager, fast = make(False), make(False), make(True)
     steps = compiled_frames(8, 3, pool=5)
     p_full = torch.cat([o[P_FULL].reshape(-1) for o in rollout(probe, steps)])
-    for pol in (eager, fast):  # a threshold that splits the steps (options change in place)
-        pol.model.routing.tau_full = float(p_full.median())
+    # a threshold that splits the steps, halfway between two of their values, so that a
+    # one-ulp difference of the compiled path cannot flip a step (options change in place)
+    values = p_full.unique()
+    middle = len(values) // 2
+    for pol in (eager, fast):
+        pol.model.routing.tau_full = float(values[middle - 1 : middle + 1].mean())
     outs_e, outs_f = rollout(eager, steps), rollout(fast, steps)
     n_v = eager.model.config.n_vision
     k = keep_count(n_v, 0.4)

@@ -5,6 +5,12 @@ Equality is checked in float64: the teacher's DDIM head amplifies a one-ulp chan
 float32 to about 1e-4 in the actions (the eager path alone does that too), so float32 actions
 of two correct implementations need not agree to 1e-5; in float64 they agree to 1e-9 and a
 wrong graph differs by far more. Float32 is checked at the feature ``z``.
+
+Inductor's kernels are checked against eager by the dense tests and one routed one. The tests of
+the logic around them (bucketing, sub-batches, signatures, skipped guards, graph counts,
+options changed in place, pickling) take the ``dynamo_only`` fixture: the ``eager`` backend
+captures the same dynamo graphs with the same guards and runs them without compiling kernels,
+which from a cold cache takes minutes on the 2-core CI machine.
 """
 
 from __future__ import annotations
@@ -97,6 +103,11 @@ def test_compiled_vla_rejects_an_unknown_mode_or_bad_buckets():
         CompiledVLA(teacher(), mode="fastest")
     with pytest.raises(ValueError, match="buckets"):
         CompiledVLA(teacher(), buckets=(4, 2))
+    with pytest.raises(ValueError, match="unknown compile backend 'fast'; accepted: .*inductor"):
+        CompiledVLA(teacher(), backend="fast")
+    with pytest.raises(ValueError, match="'max-autotune' is inductor's"):
+        CompiledVLA(teacher(), mode="max-autotune", backend="eager")
+    assert CompiledVLA(teacher()).backend == "inductor"
 
 
 def test_vision_matmul_equals_the_convolution():
@@ -152,7 +163,10 @@ def test_compiled_path_is_not_used_with_gradients_on():
     ],
     ids=lambda o: "-".join(str(v) for v in o.values()),
 )
-def test_compiled_routed_policy_equals_eager_in_float64(options):
+def test_compiled_routed_policy_equals_eager_in_float64(options, request):
+    if options != {"mode": "routed", "num_layers_skipped": 1}:  # that one: inductor's kernels
+        request.getfixturevalue("dynamo_only")
+
     def make(compile):
         torch.manual_seed(1)
         return RoutedVLAPolicy(teacher(), seed=0, compile=compile, **options).double()
@@ -168,7 +182,9 @@ def test_compiled_routed_policy_equals_eager_in_float64(options):
         assert any(bool(o[CACHE_HIT].any()) for o in outs_e)  # the check covered hits
 
 
-def test_a_compiled_routed_step_follows_options_changed_in_place_after_its_graphs_are_built():
+def test_a_compiled_routed_step_follows_options_changed_in_place_after_its_graphs_are_built(
+    dynamo_only,
+):
     # built graphs run with most dynamo guards skipped (CompiledVLA._run): an option changed in
     # place on the same model must still give a new signature, and so the right graph
     def make(compile, **options):
@@ -191,7 +207,7 @@ def test_a_compiled_routed_step_follows_options_changed_in_place_after_its_graph
         assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9
 
 
-def test_compiled_stages_skip_guards_only_for_a_signature_seen_before(monkeypatch):
+def test_compiled_stages_skip_guards_only_for_a_signature_seen_before(monkeypatch, dynamo_only):
     vla = teacher()
     fast = vla.compile_inference()
     stances = []
@@ -217,7 +233,7 @@ def test_compiled_stages_skip_guards_only_for_a_signature_seen_before(monkeypatc
     assert stances == [True]
 
 
-def test_a_seen_stage_under_another_global_state_compiles_again_instead_of_failing():
+def test_a_seen_stage_under_another_global_state_compiles_again_instead_of_failing(dynamo_only):
     vla = teacher()
     fast = vla.compile_inference()
     z, noise = torch.randn(1, CFG.d_model).double(), torch.randn(1, 16, 7).double()
@@ -240,7 +256,7 @@ def test_a_seen_stage_under_another_global_state_compiles_again_instead_of_faili
     assert (fewer - first).abs().max() < 1e-9 and (other - first).abs().max() < 1e-9
 
 
-def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch():
+def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch(dynamo_only):
     torch.manual_seed(1)
     policy = RoutedVLAPolicy(
         teacher(torch.float32), seed=0, compile=True, mode="routed", num_layers_skipped=1
@@ -270,12 +286,13 @@ def test_compiled_graphs_stay_bounded_over_200_steps_with_a_changing_sub_batch()
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= policy.vla.compiled.num_graphs
 
 
-def test_a_pickled_compiled_policy_compiles_again_and_acts_alike():
+def test_a_pickled_compiled_policy_compiles_again_and_acts_alike(dynamo_only):
     import pickle
 
     policy = DenseVLAPolicy(teacher(), seed=0, compile=True)
     copy = pickle.loads(pickle.dumps(policy))  # what a spawned evaluation worker receives
     assert copy.compiled and copy.vla.compiled is not policy.vla.compiled
+    assert copy.vla.compiled.backend == policy.vla.compiled.backend == "eager"
     steps = frames(2, 1)
     for a, b in zip(rollout(policy, steps), rollout(copy, steps), strict=True):
         assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9

@@ -55,12 +55,24 @@ from ac2vla_rl.models.rope import RopeAngles
 if TYPE_CHECKING:  # pragma: no cover
     from ac2vla_rl.models.vla import DenseVLA
 
-__all__ = ["BATCH_BUCKETS", "COMPILE_MODES", "CompiledVLA", "batch_bucket", "pad_batch"]
+__all__ = [
+    "BATCH_BUCKETS",
+    "COMPILE_MODES",
+    "DEFAULT_BACKEND",
+    "CompiledVLA",
+    "batch_bucket",
+    "pad_batch",
+]
 
 #: the batch sizes a compiled stage is built for (a larger batch rounds up to a multiple of 128)
 BATCH_BUCKETS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128)
 #: ``torch.compile`` modes accepted (None: the device's default)
 COMPILE_MODES = (None, "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+#: the ``torch.compile`` backend a :class:`CompiledVLA` uses when none is given. ``"inductor"``
+#: generates fused kernels (the speed-up); ``"eager"`` captures the same dynamo graphs and runs
+#: them eagerly: the bucketing, signatures and guards behave alike, with no kernel compilation
+#: (what the tests of that logic use, since compiling kernels from a cold cache takes minutes)
+DEFAULT_BACKEND = "inductor"
 #: compiled graphs allowed per stage function before dynamo falls back to eager (the default of
 #: 8 is too few for several tasks' instruction lengths times sub-batch buckets)
 RECOMPILE_LIMIT = 64
@@ -129,7 +141,10 @@ class CompiledVLA:
 
     Keyword Args:
         mode: the ``torch.compile`` mode (:data:`COMPILE_MODES`); None is ``"reduce-overhead"``
-            (CUDA graphs) on CUDA and the default mode elsewhere.
+            (CUDA graphs) on CUDA and the default mode elsewhere. Modes other than the default
+            are inductor's.
+        backend: the ``torch.compile`` backend (``"inductor"``, ``"aot_eager"``, ``"eager"``,
+            ...); None is :data:`DEFAULT_BACKEND`.
         buckets: the batch sizes to build graphs for (:data:`BATCH_BUCKETS`).
         skip_guards: once a call's exact signature has built a graph, run it with dynamo's
             guards reduced to those that tell built graphs apart (:meth:`_run`).
@@ -146,17 +161,28 @@ class CompiledVLA:
         mode: str | None = None,
         buckets: Sequence[int] = BATCH_BUCKETS,
         skip_guards: bool = True,
+        backend: str | None = None,
     ):
         if mode not in COMPILE_MODES:
             raise ValueError(f"unknown compile mode {mode!r}; accepted: {COMPILE_MODES}")
+        backend = DEFAULT_BACKEND if backend is None else backend
+        if not isinstance(backend, str) or backend not in torch._dynamo.list_backends(None):
+            raise ValueError(
+                f"unknown compile backend {backend!r}; accepted: "
+                f"{sorted(torch._dynamo.list_backends(None))}"
+            )
+        if backend != "inductor" and mode not in (None, "default"):
+            raise ValueError(f"compile mode {mode!r} is inductor's; backend {backend!r} takes none")
         buckets = tuple(int(b) for b in buckets)
         if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(set(buckets)):
             raise ValueError(f"buckets must be increasing positive sizes, got {buckets}")
         self.vla = vla
         self.device_type = vla.cognition.device.type
         if mode is None:
-            mode = "reduce-overhead" if self.device_type == "cuda" else "default"
+            cuda = self.device_type == "cuda" and backend == "inductor"
+            mode = "reduce-overhead" if cuda else "default"
         self.mode = mode
+        self.backend = backend
         self.cudagraphs = mode == "reduce-overhead" and self.device_type == "cuda"
         self.buckets = buckets
         self.skip_guards = bool(skip_guards)
@@ -167,7 +193,7 @@ class CompiledVLA:
             dynamo.recompile_limit = limit
         else:  # pragma: no cover - older torch
             dynamo.cache_size_limit = limit
-        opts = {"dynamic": False, "mode": None if mode == "default" else mode}
+        opts = {"dynamic": False, "mode": None if mode == "default" else mode, "backend": backend}
         self._opts = opts
         self._extra: dict[Callable[..., Any], Callable[..., Any]] = {}
         self._vision = torch.compile(_vision, **opts)

@@ -131,14 +131,18 @@ class DenseVLA(nn.Module):
 
     # -- compiled inference -------------------------------------------------------------
     def compile_inference(
-        self, mode: str | None = None, buckets: Sequence[int] | None = None
+        self,
+        mode: str | None = None,
+        buckets: Sequence[int] | None = None,
+        backend: str | None = None,
     ) -> CompiledVLA:
         """Run inference (gradients off) through compiled graphs from now on: the vision
         encoder, the backbone blocks (one shared graph) and the DDIM loop
-        (:class:`~ac2vla_rl.models.compiled.CompiledVLA`; ``mode`` and ``buckets`` go to
-        it). Returns it; calling again replaces it. Training (gradients on) stays eager."""
+        (:class:`~ac2vla_rl.models.compiled.CompiledVLA`; ``mode``, ``buckets`` and
+        ``backend`` go to it). Returns it; calling again replaces it. Training (gradients on)
+        stays eager."""
         kwargs = {} if buckets is None else {"buckets": buckets}
-        self._compiled = CompiledVLA(self, mode=mode, **kwargs)
+        self._compiled = CompiledVLA(self, mode=mode, backend=backend, **kwargs)
         return self._compiled
 
     def __getstate__(self) -> dict[str, Any]:
@@ -146,15 +150,16 @@ class DenseVLA(nn.Module):
         state = dict(self.__dict__)
         c = state.pop("_compiled", None)
         state["_compiled"] = None
-        state["_compile_args"] = None if c is None else (c.mode, c.buckets)
+        state["_compile_args"] = None if c is None else (c.mode, c.buckets, c.backend)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         args = state.pop("_compile_args", None)
         super().__setstate__(state)
         if args is not None:
-            mode, buckets = args
-            self.compile_inference(mode=None if mode == "default" else mode, buckets=buckets)
+            mode, buckets, backend = args
+            mode = None if mode == "default" else mode
+            self.compile_inference(mode=mode, buckets=buckets, backend=backend)
 
     @property
     def compiled(self) -> CompiledVLA | None:
