@@ -199,9 +199,10 @@ def explicit_options(cls: type, argv: list[str] | None, part: Any) -> dict[str, 
     return {name: getattr(part, name) for name in sorted(given & mine)}
 
 
-def error_line(err: BaseException) -> str:
+def error_line(err: BaseException, out_flag: str = "--out") -> str:
     """The one-line message a script prints for ``err``: its text (a ``KeyError``'s without the
-    quotes ``str`` adds), and for a full disk or a read-only folder what to do about it.
+    quotes ``str`` adds), and for a full disk or a read-only folder what to do about it
+    (``out_flag``: the script's output-folder flag).
 
     Examples:
         >>> from ac2vla_rl.cli import error_line
@@ -217,20 +218,22 @@ def error_line(err: BaseException) -> str:
         if err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             text = (
                 f"no space left on the output folder's disk{where}: free space or pick another "
-                "--out, then rerun the same command (what was written before is kept)"
+                f"{out_flag}, then rerun the same command (what was written before is kept)"
             )
         elif err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
             text = (
                 f"cannot write{where}: the folder is read-only or not yours ({err.strerror}); "
-                "pick another --out"
+                f"pick another {out_flag}"
             )
     return "error: " + " ".join(text.split())
 
 
-def run_cli(main: Callable[..., Any], *args: Any) -> Any:
+def run_cli(main: Callable[..., Any], *args: Any, out_flag: str = "--out") -> Any:
     """Run a script's ``main(*args)``; a bad input (:data:`BAD_INPUT_ERRORS`) prints
     :func:`error_line` on stderr and exits with status 2, like a bad flag does (set
-    ``AC2VLA_TRACEBACK=1`` for the traceback). Other exceptions (bugs) propagate unchanged.
+    ``AC2VLA_TRACEBACK=1`` for the traceback; ``out_flag``: the script's output-folder flag,
+    which the advice for a full or read-only folder names). Other exceptions (bugs) propagate
+    unchanged.
 
     Examples:
         >>> from ac2vla_rl.cli import run_cli
@@ -247,5 +250,5 @@ def run_cli(main: Callable[..., Any], *args: Any) -> Any:
     except BAD_INPUT_ERRORS as err:
         if os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
             raise
-        print(error_line(err), file=sys.stderr, flush=True)
+        print(error_line(err, out_flag), file=sys.stderr, flush=True)
         raise SystemExit(2) from None

@@ -66,11 +66,11 @@ def main(argv: list[str] | None = None) -> dict:
     samples: list[dict] = []
     start = time.perf_counter()
 
-    def on_episode(result) -> None:
+    def on_episode(index: int, result) -> None:
         gc.collect()
         samples.append(
             {
-                "episode": len(samples),
+                "episode": index,
                 "rss_mib": _rss_mib(),
                 "fds": _fds(),
                 "success": bool(result[0]),

@@ -1,4 +1,5 @@
-"""evaluate_success: structure, JSON summary, reproducibility from the seed, Wilson interval."""
+"""evaluate_success: structure, JSON summary, reproducibility from the seed, Wilson interval,
+resuming an interrupted evaluation from its episode log."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import json
 import pytest
 import torch
 
-from ac2vla_rl.eval import evaluate_success, wilson_interval
+from ac2vla_rl.eval import EpisodeLog, episode_log_path, evaluate_success, wilson_interval
+from ac2vla_rl.keys import FLOPS
 from ac2vla_rl.models import VLAConfig
 from ac2vla_rl.policy import DenseVLAPolicy
 
@@ -81,6 +83,75 @@ def test_evaluate_success_runs_a_dense_policy_on_pixels():
     assert res["cache_hit_rate"] == 0.0 and res["cache_request_rate"] == 0.0
 
 
+class Crashing(Recorder):
+    """A Recorder that writes a route key depending on what it sees (so that episodes' stats
+    differ), and raises on its ``crash_at``-th call: a crash in the middle of an evaluation."""
+
+    def __init__(self, crash_at: int | None = None):
+        super().__init__()
+        self.calls, self.crash_at = 0, crash_at
+
+    def __call__(self, td):
+        self.calls += 1
+        if self.calls == self.crash_at:
+            raise RuntimeError("planted crash")
+        td = super().__call__(td)
+        td[FLOPS] = td["object_state"].double().abs().sum().reshape(1)
+        return td
+
+
+def _without_time(res: dict) -> dict:
+    return {k: v for k, v in res.items() if k not in ("wall_s", "resumed_episodes")}
+
+
+def test_an_interrupted_evaluation_resumes_from_its_episode_log_to_the_same_summary(tmp_path):
+    run = dict(episodes=4, seed=3, pixels=False, max_steps=4, resume_key={"policy": "crashing"})
+    whole = evaluate_success(Crashing(), "Lift", json_path=tmp_path / "a" / "Lift.json", **run)
+    assert whole["resumed_episodes"] == 0 and len(set(whole["episode_seeds"])) == 4
+    assert not episode_log_path(tmp_path / "a" / "Lift.json").exists()  # removed at the end
+
+    path = tmp_path / "b" / "Lift.json"
+    # calls: the collector's probe, then 4 per episode; the 11th is in episode 2
+    with pytest.raises(RuntimeError, match="planted crash"):
+        evaluate_success(Crashing(crash_at=11), "Lift", json_path=path, **run)
+    log = episode_log_path(path)
+    assert not path.exists() and len(log.read_text().splitlines()) == 1 + 2  # header, 2 episodes
+    again = Crashing()
+    resumed = evaluate_success(again, "Lift", json_path=path, **run)
+    assert resumed["resumed_episodes"] == 2
+    assert _without_time(resumed) == _without_time(whole)
+    assert json.loads(path.read_text())["flops_per_step"] == whole["flops_per_step"]
+    assert len(again.first_obs) == 1 + 2  # the probe, then only episodes 2 and 3 ran
+    assert not log.exists()
+
+
+def test_an_episode_log_of_another_evaluation_is_discarded_with_a_warning(tmp_path, caplog):
+    path = tmp_path / "Lift.json"
+    run = dict(episodes=2, seed=0, pixels=False, max_steps=3, json_path=path)
+    with pytest.raises(RuntimeError):
+        evaluate_success(Crashing(crash_at=5), "Lift", resume_key={"checkpoint": "aaa"}, **run)
+    assert episode_log_path(path).exists()
+    with caplog.at_level("WARNING", logger="ac2vla_rl.eval.episode_log"):
+        res = evaluate_success(Crashing(), "Lift", resume_key={"checkpoint": "bbb"}, **run)
+    assert res["resumed_episodes"] == 0
+    assert "another evaluation (differs in: policy)" in caplog.text
+
+
+def test_an_episode_log_ignores_a_killed_writers_partial_last_line(tmp_path):
+    path = tmp_path / "Lift.episodes.jsonl"
+    log = EpisodeLog(path, {"seed": 0})
+    log.add(0, (True, 5, {"flops_per_step": 2.5}))
+    log.add(1, (False, 7, {}))
+    log.close()
+    path.write_text(path.read_text() + '{"index": 2, "succ')  # cut mid-line by a kill
+    reopened = EpisodeLog(path, {"seed": 0})
+    assert reopened.done == {0: (True, 5, {"flops_per_step": 2.5}), 1: (False, 7, {})}
+    reopened.add(2, (True, 3, {}))  # appends on a line of its own
+    assert sorted(EpisodeLog(path, {"seed": 0}).done) == [0, 1, 2]
+    path.write_text('{"format": 1, "ke')  # killed while writing the header
+    assert EpisodeLog(path, {"seed": 0}).done == {} and not path.exists()
+
+
 def test_wilson_interval_matches_known_values():
     lo, hi = wilson_interval(8, 10)
     assert round(lo, 4) == 0.4902 and round(hi, 4) == 0.9433
@@ -92,12 +163,12 @@ def test_evaluate_success_rejects_bad_arguments():
         evaluate_success(Recorder(), "Lift", episodes=0, seed=0, pixels=False)
 
 
-def test_docstring_examples_run():
+@pytest.mark.parametrize("module", ["success", "episode_log"])
+def test_docstring_examples_run(module):
     import doctest
+    import importlib
 
-    import ac2vla_rl.eval.success
-
-    result = doctest.testmod(ac2vla_rl.eval.success)
+    result = doctest.testmod(importlib.import_module(f"ac2vla_rl.eval.{module}"))
     assert result.failed == 0 and result.attempted > 0
 
 

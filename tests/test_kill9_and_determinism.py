@@ -6,12 +6,11 @@ The pipeline is ``train/collect.py`` -> ``train/pretrain.py`` -> ``train/distill
 1. two uninterrupted runs in fresh processes give the same result (the demos, checkpoints
    and metrics are equal): determinism;
 2. a third run is killed with SIGKILL 5 times, each at a random time 0-1 s after that run
-   first wrote to its output (so each restart makes progress before it dies; for
-   ``evaluate.py``, which starts over on a rerun and writes at its end, at a random time
-   within 30-85% of the time the reference run took to write; seeded, the seed is in the test
-   output), and restarted each time; after every kill every file in the output is readable
-   (checkpoints with ``torch.load(weights_only=True)``, JSON, memmapped folders, the demo
-   store); the final restart completes and its result equals the uninterrupted run's.
+   first wrote to its output (so each restart makes progress before it dies; seeded, the seed
+   is in the test output), and restarted each time; after every kill every file in the output
+   is readable (checkpoints with ``torch.load(weights_only=True)``, JSON and JSON lines,
+   memmapped folders, the demo store); the final restart completes and its result equals the
+   uninterrupted run's.
 
 A kill that comes after the restarted run already finished counts as no kill; the test asserts
 at least 3 of the 5 killed a running process.
@@ -78,6 +77,10 @@ def assert_all_readable(root: Path) -> None:
             json.loads(path.read_text())
             if path.name == "demos.json":
                 DemoStore(path.parent, readonly=True)
+        elif path.suffix == ".jsonl":  # an evaluation's episode log: every line but a cut last
+            lines = path.read_text().split("\n")
+            for line in lines[:-1]:
+                json.loads(line)
 
 
 def _run(cmd: list[str], watch: Path, timeout: float = 600) -> tuple[float, float]:
@@ -111,21 +114,16 @@ def _newest_write(root: Path) -> float:
     return newest
 
 
-def _killed_chain(
-    cmd: list[str], out: Path, rng, window: tuple[float, float] | None = None, timeout=600
-) -> int:
+def _killed_chain(cmd: list[str], out: Path, rng, timeout=600) -> int:
     """Start ``cmd``, wait until it has written something under ``out`` (so that the chain
-    advances), then SIGKILL it a random 0-1 s later (with ``window``: at a random time in it,
-    from the start, for a script that starts over on a rerun); ``KILLS`` times, checking every
-    file under ``out`` after each kill; then run it to the end. Returns the number of real kills
-    (a run that finished before its kill time counts as none)."""
+    advances), then SIGKILL it a random 0-1 s later; ``KILLS`` times, checking every file under
+    ``out`` after each kill; then run it to the end. Returns the number of real kills (a run
+    that finished before its kill time counts as none)."""
     kills = 0
     for _ in range(KILLS):
         started = time.time()
         proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
-            if window is not None:
-                proc.wait(rng.uniform(*window))
             while proc.poll() is None and _newest_write(out) < started:
                 assert time.time() - started < timeout, f"{cmd} wrote nothing in {timeout} s"
                 time.sleep(0.02)
@@ -171,7 +169,10 @@ def _assert_same_state(a: Path, b: Path) -> None:
 
 
 def _eval_results(folder: Path) -> dict:
-    keep = ("successes", "episode_success", "lengths", "flops_per_step", "cache_hit_rate")
+    keep = (
+        "successes", "episode_success", "lengths", "flops_per_step", "cache_hit_rate",
+        "cache_request_rate", "tokens_kept", "layers_run",
+    )  # fmt: skip
     return {
         p.name: {k: v for k, v in json.loads(p.read_text()).items() if k in keep}
         for p in sorted(folder.glob("*.json"))
@@ -190,16 +191,12 @@ def work(tmp_path_factory):
     return tmp_path_factory.mktemp("kill9")
 
 
-def _three_runs(work: Path, name: str, make_cmd, watch_name: str, rng, starts_over=False):
-    """Runs ``a`` and ``b`` uninterrupted and ``c`` killed; returns their folders and kills.
-    ``starts_over``: the script redoes everything on a rerun (kill times are then drawn from
-    30-85% of the time the reference run took to first write its output)."""
+def _three_runs(work: Path, name: str, make_cmd, watch_name: str, rng):
+    """Runs ``a`` and ``b`` uninterrupted and ``c`` killed; returns their folders."""
     folders = {run: work / f"{name}_{run}" for run in "abc"}
     first, total = _run(make_cmd(folders["a"]), folders["a"] / watch_name)
     _run(make_cmd(folders["b"]), folders["b"] / watch_name)
-    # a script that starts over writes its output at its end: kill before that
-    window = (0.3 * first, 0.85 * first) if starts_over else None
-    kills = _killed_chain(make_cmd(folders["c"]), folders["c"], rng, window)
+    kills = _killed_chain(make_cmd(folders["c"]), folders["c"], rng)
     print(f"{name}: reference {total:.1f} s (first write at {first:.1f} s), {kills} kills")
     assert kills >= 3, f"only {kills} of {KILLS} kills landed while {name} was running"
     return folders
@@ -281,19 +278,24 @@ def test_distill_is_deterministic_and_survives_kill_9(distilled):
     assert history[0] == history[1] == history[2] and len(history[0]) > 0
 
 
-def test_evaluate_is_deterministic_and_survives_kill_9(work, pretrained, rng):
+def test_evaluate_is_deterministic_and_survives_kill_9(work, pretrained, distilled, rng):
     teacher = pretrained["a"] / "teacher.pt"
+    router = distilled["a"] / "router.pt"  # routed: hits, tokens and layers vary by step
 
     def cmd(out: Path) -> list[str]:
         return _cmd(
-            "evaluate", "--checkpoint", str(teacher), "--tasks", "Lift",
-            "--episodes", "2", "--threads", "1", "--out-dir", str(out),
+            "evaluate", "--checkpoint", str(teacher), "--router", str(router),
+            "--mode", "routed", "--tasks", "Lift", "--episodes", "20", "--max-steps", "8",
+            "--threads", "1", "--out-dir", str(out),
         )  # fmt: skip
 
-    # a rerun evaluates every task again (each task's summary is written atomically at its end)
-    runs = _three_runs(work, "evaluate", cmd, "Lift_sighted.json", rng, starts_over=True)
+    # a rerun resumes from the task's episode log, written as each episode ends
+    runs = _three_runs(work, "evaluate", cmd, "Lift_sighted_ac2_routed.episodes.jsonl", rng)
     a, b, c = (_eval_results(runs[r]) for r in "abc")
     assert len(a) == 1 and a == b == c
+    assert not list(runs["c"].glob("*.jsonl"))  # the log is gone once the summary is written
+    (summary,) = runs["c"].glob("*.json")
+    assert json.loads(summary.read_text())["resumed_episodes"] > 0  # resumed, not started over
 
 
 @pytest.mark.reliability

@@ -4,11 +4,14 @@
     python train/evaluate.py --tasks Lift --episodes 50 --blind  # the blind check (pixels zeroed)
 
 Writes one JSON summary per task (success rate, Wilson 95% interval, per-episode results) into
-``--out-dir`` and prints a table.
+``--out-dir`` and prints a table. While a task runs, its finished episodes are logged beside
+its summary (``<task>_<tag>.episodes.jsonl``): rerunning the same command after a crash or a
+kill resumes each task where it stopped (``--no-resume`` starts over).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +22,7 @@ import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options, run_cli
 from ac2vla_rl.envs import task_names
 from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
+from ac2vla_rl.eval.episode_log import file_digest
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.policy.routed import resolve_router
@@ -33,6 +37,9 @@ class EvaluateOptions:
     )
     tasks: list[str] = field(default_factory=task_names, metadata={"help": "tasks to evaluate"})
     episodes: int = field(default=50, metadata={"help": "episodes per task"})
+    max_steps: int | None = field(
+        default=None, metadata={"help": "episode step limit (none: each task's horizon)"}
+    )
     seed: int = field(
         default=10_000,
         metadata={"help": "base seed (episode i: seed + i; demos were collected from seed 0)"},
@@ -51,6 +58,13 @@ class EvaluateOptions:
         },
     )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
+    resume: bool = field(
+        default=True,
+        metadata={
+            "help": "resume an interrupted run from the episode logs in --out-dir (a log of "
+            "another checkpoint or other options is discarded)"
+        },
+    )
     router: str | None = field(
         default="default",
         metadata={
@@ -93,6 +107,15 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
     if routed:
         tag += f"_{r.method}_{r.mode}"
+    # what the episodes depend on: a log written under another key is another evaluation's
+    resume_key = {
+        "checkpoint": file_digest(opts.checkpoint),
+        "router": file_digest(router),
+        "routing": dataclasses.asdict(r) if routed else None,
+        "blind": opts.blind,
+        "ensemble": opts.ensemble,
+        "compile": opts.compile,
+    }
     results = {}
     for task in opts.tasks:
         res = evaluate_success(
@@ -101,9 +124,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             episodes=opts.episodes,
             seed=opts.seed,
             image_size=image_size,
+            max_steps=opts.max_steps,
             workers=opts.workers,
             json_path=Path(opts.out_dir) / f"{task}_{tag}.json",
             progress=f"{task} {tag}",
+            resume_key=resume_key if opts.resume else None,
         )
         results[task] = res
         lo, hi = res["ci95"]
@@ -113,7 +138,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             f"mean length {res['mean_length']:.0f}, {res['wall_s']:.0f} s, "
             f"{res.get('flops_per_step', float('nan')) / 1e6:.0f} MFLOP/step, "
             f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%, "
-            f"{res.get('latency_ms', float('nan')):.2f} ms/step",
+            f"{res.get('latency_ms', float('nan')):.2f} ms/step"
+            + (f" ({res['resumed_episodes']} episodes resumed)" if res["resumed_episodes"] else ""),
             flush=True,
         )
     print(json.dumps({t: r["success_rate"] for t, r in results.items()}))
@@ -121,4 +147,4 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
 
 
 if __name__ == "__main__":
-    run_cli(main)
+    run_cli(main, out_flag="--out-dir")

@@ -6,6 +6,13 @@ for policies with ``reset_noise``, the policy's noise reseeded ``seed + i``), so
 is reproducible on its own: the same ``seed`` gives the same result whatever the number of
 ``workers``.
 
+With ``json_path`` and ``resume_key`` (what ``train/evaluate.py`` passes), every finished
+episode is also appended to an episode log beside the summary
+(:class:`~ac2vla_rl.eval.episode_log.EpisodeLog`), so that a rerun of an interrupted
+evaluation (a crash, a kill) runs only the episodes that had not finished, and gives the
+summary an uninterrupted run gives (wall time and latency aside). The log is removed once the
+summary is written.
+
 Examples:
     >>> import torch
     >>> from ac2vla_rl.eval import evaluate_success
@@ -23,7 +30,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
@@ -33,9 +40,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
+from ac2vla_rl.eval.episode_log import EpisodeLog, EpisodeResult
 from ac2vla_rl.keys import CACHE_HIT, CACHE_REQUEST, FLOPS, LAYER_MASK, POLICY_MS, TOKEN_MASK
 
-__all__ = ["evaluate_success", "make_eval_env", "wilson_interval"]
+__all__ = ["episode_log_path", "evaluate_success", "make_eval_env", "wilson_interval"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -111,7 +119,7 @@ class _ProgressBar:
             self.bar = tqdm(total=total, desc=label)
         self.done = self.successes = 0
 
-    def add(self, result: tuple[bool, int, dict[str, float]]) -> None:
+    def add(self, result: EpisodeResult) -> None:
         self.done += 1
         self.successes += bool(result[0])
         if self.bar is not None:
@@ -130,9 +138,10 @@ def _run_episodes(
     seed: int,
     env_options: dict[str, Any],
     threads: int | None = None,
-    on_episode: Callable[[tuple[bool, int, dict[str, float]]], None] | None = None,
-) -> list[tuple[bool, int, dict[str, float]]]:
-    """Episodes ``seed + i`` for ``i`` in ``indices``, gathered by one TorchRL ``Collector``.
+    on_episode: Callable[[int, EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """Episodes ``seed + i`` for ``i`` in ``indices``, gathered by one TorchRL ``Collector``
+    (``on_episode(i, result)`` is called as each one ends).
 
     The collector yields one complete trajectory per iteration (``trajs_per_batch=1``, polled
     a step at a time so nothing runs past the episode's end); before each one the env is
@@ -167,12 +176,19 @@ def _run_episodes(
             success = bool(td["next", "success"].any())
             out.append((success, int(td.shape[0]), _route_stats(td)))
             if on_episode is not None:
-                on_episode(out[-1])
+                on_episode(i, out[-1])
     finally:
         collector.shutdown()
         if not env.is_closed:
             env.close()
     return out
+
+
+def episode_log_path(json_path: str | os.PathLike) -> Path:
+    """The episode log an evaluation writing ``json_path`` keeps while it runs
+    (``Lift_sighted.json`` -> ``Lift_sighted.episodes.jsonl``)."""
+    path = Path(json_path)
+    return path.with_name(f"{path.stem}.episodes.jsonl")
 
 
 def evaluate_success(
@@ -188,6 +204,7 @@ def evaluate_success(
     pixels: bool = True,
     env_kwargs: dict[str, Any] | None = None,
     progress: bool | str = False,
+    resume_key: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` closed-loop episodes of ``task`` and summarise their success.
 
@@ -207,11 +224,17 @@ def evaluate_success(
         pixels: render images (``False`` for policies that do not look, e.g. in tests).
         env_kwargs: more ``RobosuiteEnv`` keyword arguments (``placement``, ...).
         progress: a progress bar with the running success rate (a string labels it).
+        resume_key: with ``json_path``, what identifies the policy (checkpoint digests, its
+            options; JSON-serialisable): finished episodes are logged beside the summary
+            (:func:`episode_log_path`), and a rerun with the same key and arguments runs only
+            the episodes missing from the log (module docstring). None: no log, every
+            episode runs.
 
     Returns:
         ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
         ``, "episode_seeds", "episode_success": [bool], "lengths": [int], "mean_length",
-        "image_size", "max_steps", "wall_s"}``, plus, for the route keys the policy wrote, their
+        "image_size", "max_steps", "wall_s", "resumed_episodes"}`` (``wall_s``: this call's
+        time; ``resumed_episodes``: the episodes read back from the log), plus, for the route keys the policy wrote, their
         means per step over all episodes' steps (sums over the steps, divided by the number of
         steps):
 
@@ -237,35 +260,57 @@ def evaluate_success(
         raise ValueError(f"workers must be >= 1, got {workers}")
     env_options = dict(image_size=image_size, pixels=pixels, max_steps=max_steps)
     env_options.update(env_kwargs or {})
+    from ac2vla_rl.envs import get_task
+
+    name = get_task(task).name
     start = time.perf_counter()
+    log = None
+    if resume_key is not None and json_path is not None:
+        key = {"task": name, "seed": seed, "env": env_options, "policy": dict(resume_key)}
+        log = EpisodeLog(episode_log_path(json_path), key)
+    done = {i: r for i, r in (log.done if log is not None else {}).items() if i < episodes}
     indices = list(range(episodes))
+    todo = [i for i in indices if i not in done]
     bar = _ProgressBar(progress, episodes)
-    if workers == 1:
-        results = _run_episodes(policy, task, indices, seed, env_options, on_episode=bar.add)
-    else:
-        # blocks of a few episodes, so the bar moves while the workers run
-        size = max(1, math.ceil(episodes / (4 * workers)))
-        blocks = [indices[k : k + size] for k in range(0, episodes, size)]
-        by_index = {}
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            futures = {
-                pool.submit(_run_episodes, policy, task, b, seed, env_options, 1): b for b in blocks
-            }
-            for fut in as_completed(futures):
-                res = fut.result()
-                by_index.update(zip(futures[fut], res, strict=True))
-                for r in res:
-                    bar.add(r)
-        results = [by_index[i] for i in indices]
+    for i in sorted(done):
+        bar.add(done[i])
+
+    def finished(i: int, result: EpisodeResult) -> None:
+        bar.add(result)
+        if log is not None:
+            log.add(i, result)
+
+    by_index = dict(done)
+    try:
+        if workers == 1 or len(todo) <= 1:
+            if todo:
+                got = _run_episodes(policy, task, todo, seed, env_options, on_episode=finished)
+                by_index.update(zip(todo, got, strict=True))
+        else:
+            # blocks of a few episodes, so the bar moves while the workers run
+            size = max(1, math.ceil(len(todo) / (4 * workers)))
+            blocks = [todo[k : k + size] for k in range(0, len(todo), size)]
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                futures = {
+                    pool.submit(_run_episodes, policy, task, b, seed, env_options, 1): b
+                    for b in blocks
+                }
+                for fut in as_completed(futures):
+                    res = fut.result()
+                    for i, r in zip(futures[fut], res, strict=True):
+                        by_index[i] = r
+                        finished(i, r)
+    finally:
+        if log is not None:
+            log.close()
+    results = [by_index[i] for i in indices]
     bar.close()
     successes = [r[0] for r in results]
     lengths = [r[1] for r in results]
     stats = [r[2] for r in results]
     k = sum(successes)
-    from ac2vla_rl.envs import get_task
-
     summary = {
-        "task": get_task(task).name,
+        "task": name,
         "episodes": episodes,
         "seed": seed,
         "successes": k,
@@ -278,14 +323,17 @@ def evaluate_success(
         "image_size": image_size,
         "max_steps": max_steps,
         "wall_s": time.perf_counter() - start,
+        "resumed_episodes": len(done),
     }
-    for name in sorted(set().union(*stats)):  # per step, over all episodes' steps
-        steps = sum(n for st, n in zip(stats, lengths, strict=True) if name in st)
-        summary[name] = sum(st[name] for st in stats if name in st) / max(steps, 1)
+    for stat in sorted(set().union(*stats)):  # per step, over all episodes' steps
+        steps = sum(n for st, n in zip(stats, lengths, strict=True) if stat in st)
+        summary[stat] = sum(st[stat] for st in stats if stat in st) / max(steps, 1)
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
         tmp.write_text(json.dumps(summary, indent=2))
         os.replace(tmp, path)
+    if log is not None:
+        log.remove()  # the summary holds it all now; a rerun evaluates again
     return summary

@@ -1,0 +1,162 @@
+"""An append-only log of finished evaluation episodes, so that an interrupted evaluation resumes
+where it stopped instead of starting over.
+
+The log is a JSON-lines file. Its first line is a header, ``{"format": 1, "key": {...}}``,
+where ``key`` says which evaluation wrote it (task, seeds, image size, policy checkpoint
+digests, routing options, ...); each later line is one finished episode,
+``{"index": i, "success": bool, "length": int, "stats": {...}}``, appended, flushed and
+``fsync``-ed as soon as the episode ends. A process killed at any point leaves at most a
+partial last line, which :class:`EpisodeLog` ignores when it reopens the file. A log whose
+key differs from the run's (another checkpoint, other options) is from another evaluation:
+it is discarded with a warning, and the run starts over (as a rerun of a finished evaluation
+does, which overwrites its summary).
+
+Examples:
+    >>> import tempfile, pathlib
+    >>> from ac2vla_rl.eval.episode_log import EpisodeLog
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "Lift.episodes.jsonl"
+    >>> log = EpisodeLog(path, {"task": "Lift", "seed": 0})
+    >>> log.add(0, (True, 42, {"flops_per_step": 1e6}))
+    >>> EpisodeLog(path, {"task": "Lift", "seed": 0}).done
+    {0: (True, 42, {'flops_per_step': 1000000.0})}
+    >>> EpisodeLog(path, {"task": "Lift", "seed": 1}).done  # another run's log: discarded
+    {}
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+__all__ = ["EpisodeLog", "EpisodeResult", "file_digest"]
+
+log = logging.getLogger(__name__)
+
+#: one episode's result: (success, length, per-episode sums of the route keys)
+EpisodeResult = tuple[bool, int, dict[str, float]]
+
+
+def file_digest(path: str | os.PathLike | None) -> str | None:
+    """The SHA-256 of a file's bytes (``None`` for ``None``): what identifies a checkpoint in a
+    resume key, so that a retrained checkpoint at the same path does not resume an old run.
+
+    Examples:
+        >>> import tempfile
+        >>> from ac2vla_rl.eval.episode_log import file_digest
+        >>> with tempfile.NamedTemporaryFile() as f:
+        ...     _ = f.write(b"abc"); f.flush()
+        ...     file_digest(f.name)[:12]
+        'ba7816bf8f01'
+    """
+    if path is None:
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class EpisodeLog:
+    """The finished episodes of one evaluation, kept in ``path`` (JSON lines) as they end.
+
+    Args:
+        path: the log file; it is created with the first :meth:`add`.
+        key: what identifies the evaluation (JSON-serialisable; other values count by their
+            ``repr``). An existing log with the same
+            key is resumed; one with another key, or one that cannot be read, is discarded
+            with a warning.
+
+    Attributes:
+        done: ``{episode index: (success, length, stats)}`` read back from the log.
+    """
+
+    FORMAT = 1
+
+    def __init__(self, path: str | os.PathLike, key: Mapping[str, Any]):
+        self.path = Path(path)
+        self.key = json.loads(json.dumps(dict(key), sort_keys=True, default=repr))  # as read back
+        self.done: dict[int, EpisodeResult] = {}
+        self._file = None
+        if self.path.exists():
+            self._read()
+
+    def _read(self) -> None:
+        lines = self.path.read_text().split("\n")
+        try:
+            header = json.loads(lines[0])
+            stale = header.get("format") != self.FORMAT or header.get("key") != self.key
+        except (json.JSONDecodeError, AttributeError):
+            stale, header = True, {}
+        if stale:
+            old = header.get("key") if isinstance(header, dict) else None
+            differs = sorted(
+                k
+                for k in set(self.key) | set(old or {})
+                if (old or {}).get(k, None) != self.key.get(k, None)
+            )
+            log.warning(
+                "%s is the episode log of another evaluation (differs in: %s); starting over",
+                self.path,
+                ", ".join(differs) or "format",
+            )
+            self.path.unlink()
+            return
+        for line in lines[1:]:
+            try:
+                rec = json.loads(line)
+                self.done[int(rec["index"])] = (
+                    bool(rec["success"]),
+                    int(rec["length"]),
+                    {str(k): float(v) for k, v in rec["stats"].items()},
+                )
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
+                continue  # the partial last line of a killed writer (or an empty one)
+        self._rewrite()  # drop a partial last line, so the next append starts a line
+
+    def _rewrite(self) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with open(tmp, "w") as f:
+            f.write(self._header())
+            for i in sorted(self.done):
+                f.write(self._line(i, self.done[i]))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+    def _header(self) -> str:
+        return json.dumps({"format": self.FORMAT, "key": self.key}, sort_keys=True) + "\n"
+
+    @staticmethod
+    def _line(index: int, result: EpisodeResult) -> str:
+        success, length, stats = result
+        rec = {"index": index, "success": bool(success), "length": int(length), "stats": stats}
+        return json.dumps(rec, sort_keys=True) + "\n"
+
+    def add(self, index: int, result: EpisodeResult) -> None:
+        """Record episode ``index``'s result, durably (flushed and ``fsync``-ed)."""
+        if self._file is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fresh = not self.path.exists()
+            self._file = open(self.path, "a")
+            if fresh:
+                self._file.write(self._header())
+        self._file.write(self._line(index, result))
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.done[index] = result
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def remove(self) -> None:
+        """Delete the log (the evaluation finished and wrote its summary)."""
+        self.close()
+        self.path.unlink(missing_ok=True)
