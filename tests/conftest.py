@@ -1,7 +1,29 @@
-"""Shared test set-up."""
+"""Shared test set-up.
+
+The suite runs on ``pytest-xdist`` workers (``addopts`` in ``pyproject.toml``: one per core, at
+most 4, each test module on one worker, ``--dist loadscope``). Modules that hold slow tests are
+collected first, so that the workers start on the long ones and the short ones fill in after.
+"""
 
 import pytest
 import torch
+
+#: the modules that take longest, longest first (a serial run from cold compile caches on the
+#: 2-core CI machine: about 270, 170, 150, 100, 100 and 75 s; the rest take under 45 s each)
+LONGEST_FIRST = (
+    "test_kill9_and_determinism",
+    "test_suite",
+    "test_demos",
+    "test_compiled",
+    "test_distill",
+    "test_envs",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The :data:`LONGEST_FIRST` modules first, in that order; then the others as collected."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__.rpartition(".")[2], len(rank)))
 
 
 @pytest.fixture(autouse=True)

@@ -117,9 +117,9 @@ def _newest_write(root: Path) -> float:
 def _killed_chain(cmd: list[str], out: Path, rng, timeout=600) -> int:
     """Start ``cmd``, wait until it has written something under ``out`` (so that the chain
     advances), then SIGKILL it a random 0-1 s later; ``KILLS`` times, checking every file under
-    ``out`` after each kill; then run it to the end. Returns the number of real kills (a run
+    ``out`` after each kill; then run it to the end. Returns whether each kill was real (a run
     that finished before its kill time counts as none)."""
-    kills = 0
+    kills = []
     for _ in range(KILLS):
         started = time.time()
         proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -129,10 +129,11 @@ def _killed_chain(cmd: list[str], out: Path, rng, timeout=600) -> int:
                 time.sleep(0.02)
             proc.wait(rng.uniform(0.0, 1.0))
             assert proc.returncode == 0, proc.stderr.read().decode()[-3000:]
+            kills.append(False)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGKILL)
             proc.wait(30)
-            kills += 1
+            kills.append(True)
         finally:
             proc.stderr.close()
         assert_all_readable(out)
@@ -192,13 +193,16 @@ def work(tmp_path_factory):
 
 
 def _three_runs(work: Path, name: str, make_cmd, watch_name: str, rng):
-    """Runs ``a`` and ``b`` uninterrupted and ``c`` killed; returns their folders."""
+    """Runs ``a`` and ``b`` uninterrupted and ``c`` killed; returns their folders (and
+    ``"last_kill_landed"``: whether the final run followed a kill)."""
     folders = {run: work / f"{name}_{run}" for run in "abc"}
     first, total = _run(make_cmd(folders["a"]), folders["a"] / watch_name)
     _run(make_cmd(folders["b"]), folders["b"] / watch_name)
     kills = _killed_chain(make_cmd(folders["c"]), folders["c"], rng)
-    print(f"{name}: reference {total:.1f} s (first write at {first:.1f} s), {kills} kills")
-    assert kills >= 3, f"only {kills} of {KILLS} kills landed while {name} was running"
+    landed = sum(kills)
+    print(f"{name}: reference {total:.1f} s (first write at {first:.1f} s), {landed} kills")
+    assert landed >= 3, f"only {landed} of {KILLS} kills landed while {name} was running"
+    folders["last_kill_landed"] = kills[-1]
     return folders
 
 
@@ -295,7 +299,8 @@ def test_evaluate_is_deterministic_and_survives_kill_9(work, pretrained, distill
     assert len(a) == 1 and a == b == c
     assert not list(runs["c"].glob("*.jsonl"))  # the log is gone once the summary is written
     (summary,) = runs["c"].glob("*.json")
-    assert json.loads(summary.read_text())["resumed_episodes"] > 0  # resumed, not started over
+    if runs["last_kill_landed"]:  # the final run resumed the killed one, not started over
+        assert json.loads(summary.read_text())["resumed_episodes"] > 0
 
 
 @pytest.mark.reliability

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             f"{res.get('flops_per_step', float('nan')) / 1e6:.0f} MFLOP/step, "
             f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%, "
             f"{res.get('latency_ms', float('nan')):.2f} ms/step"
-            + (f" ({res['resumed_episodes']} episodes resumed)" if res["resumed_episodes"] else ""),
+            + (f", {resumed} episodes resumed" if (resumed := res.get("resumed_episodes")) else ""),
             flush=True,
         )
     print(json.dumps({t: r["success_rate"] for t, r in results.items()}))
