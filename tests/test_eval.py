@@ -125,6 +125,19 @@ def test_an_interrupted_evaluation_resumes_from_its_episode_log_to_the_same_summ
     assert not log.exists()
 
 
+@pytest.mark.slow
+def test_an_interrupted_evaluation_resumes_with_worker_processes_to_the_same_summary(tmp_path):
+    run = dict(episodes=5, seed=3, pixels=False, max_steps=4, resume_key={"policy": "crashing"})
+    whole = evaluate_success(Crashing(), "Lift", **run)
+    path = tmp_path / "Lift.json"
+    with pytest.raises(RuntimeError, match="planted crash"):  # episodes 0 and 1 finish
+        evaluate_success(Crashing(crash_at=11), "Lift", json_path=path, **run)
+    resumed = evaluate_success(Crashing(), "Lift", json_path=path, workers=2, **run)
+    assert resumed["resumed_episodes"] == 2
+    assert _without_time(resumed) == _without_time(whole)
+    assert not episode_log_path(path).exists()
+
+
 def test_an_episode_log_of_another_evaluation_is_discarded_with_a_warning(tmp_path, caplog):
     path = tmp_path / "Lift.json"
     run = dict(episodes=2, seed=0, pixels=False, max_steps=3, json_path=path)
