@@ -492,6 +492,26 @@ def test_full_output_folder_is_refused_and_keeps_what_it_holds(tmp_path, file_si
     assert not [p for p in leftovers if p.suffix == ".tmp"], leftovers
 
 
+def test_an_episode_log_on_a_full_disk_keeps_its_episodes(tmp_path, file_size_limit):
+    from ac2vla_rl.eval import EpisodeLog
+
+    path = tmp_path / "Lift_sighted.episodes.jsonl"
+    log = EpisodeLog(path, {"seed": 0})
+    log.add(0, (True, 40, {"flops_per_step": 1.0}))
+    log.add(1, (False, 150, {"flops_per_step": 2.0}))
+    before = path.read_bytes()
+    file_size_limit(len(before))  # no room for one more line
+    with pytest.raises(OSError) as info:
+        log.add(2, (True, 38, {"flops_per_step": 3.0}))
+    file_size_limit(1 << 40)
+    log.close()
+    # evaluate.py's output flag is --out-dir
+    assert error_line(info.value, "--out-dir").startswith("error: no space left")
+    assert "pick another --out-dir, then rerun" in error_line(info.value, "--out-dir")
+    assert path.read_bytes().startswith(before)
+    assert sorted(EpisodeLog(path, {"seed": 0}).done) == [0, 1]  # a cut line is dropped
+
+
 @pytest.fixture
 def small_folder(tmp_path):
     """A 512 KiB tmpfs mounted at ``tmp_path / "small"`` (root with mount rights only): a disk

@@ -4,8 +4,8 @@ where it stopped instead of starting over.
 The log is a JSON-lines file. Its first line is a header, ``{"format": 1, "key": {...}}``,
 where ``key`` says which evaluation wrote it (task, seeds, image size, policy checkpoint
 digests, routing options, ...); each later line is one finished episode,
-``{"index": i, "success": bool, "length": int, "stats": {...}}``, appended, flushed and
-``fsync``-ed as soon as the episode ends. A process killed at any point leaves at most a
+``{"index": i, "success": bool, "length": int, "stats": {...}}``, appended (one unbuffered
+write) and ``fsync``-ed as soon as the episode ends. A process killed at any point leaves at most a
 partial last line, which :class:`EpisodeLog` ignores when it reopens the file. A log whose
 key differs from the run's (another checkpoint, other options) is from another evaluation:
 it is discarded with a warning, and the run starts over (as a rerun of a finished evaluation
@@ -82,24 +82,24 @@ class EpisodeLog:
         self.path = Path(path)
         self.key = json.loads(json.dumps(dict(key), sort_keys=True, default=repr))  # as read back
         self.done: dict[int, EpisodeResult] = {}
-        self._file = None
+        self._fd: int | None = None
         if self.path.exists():
             self._read()
 
     def _read(self) -> None:
-        lines = self.path.read_text().split("\n")
+        lines = self.path.read_text(errors="replace").split("\n")
         try:
             header = json.loads(lines[0])
-            stale = header.get("format") != self.FORMAT or header.get("key") != self.key
-        except (json.JSONDecodeError, AttributeError):
-            stale, header = True, {}
-        if stale:
-            old = header.get("key") if isinstance(header, dict) else None
-            differs = sorted(
-                k
-                for k in set(self.key) | set(old or {})
-                if (old or {}).get(k, None) != self.key.get(k, None)
-            )
+            if not isinstance(header, dict):
+                raise ValueError("not a header")
+        except ValueError:  # killed while writing the header, or not an episode log
+            log.warning("%s has no readable header; starting over", self.path)
+            self.path.unlink()
+            return
+        old = header.get("key")
+        if header.get("format") != self.FORMAT or old != self.key:
+            old = old if isinstance(old, dict) else {}
+            differs = sorted(k for k in set(self.key) | set(old) if old.get(k) != self.key.get(k))
             log.warning(
                 "%s is the episode log of another evaluation (differs in: %s); starting over",
                 self.path,
@@ -139,22 +139,27 @@ class EpisodeLog:
         return json.dumps(rec, sort_keys=True) + "\n"
 
     def add(self, index: int, result: EpisodeResult) -> None:
-        """Record episode ``index``'s result, durably (flushed and ``fsync``-ed)."""
-        if self._file is None:
+        """Record episode ``index``'s result, durably (one unbuffered append, ``fsync``-ed). On
+        a full disk this raises ``OSError`` and the episodes logged before stay readable."""
+        if self._fd is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fresh = not self.path.exists()
-            self._file = open(self.path, "a")
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             if fresh:
-                self._file.write(self._header())
-        self._file.write(self._line(index, result))
-        self._file.flush()
-        os.fsync(self._file.fileno())
+                self._write(self._header())
+        self._write(self._line(index, result))
+        os.fsync(self._fd)
         self.done[index] = result
 
+    def _write(self, text: str) -> None:
+        data = text.encode()
+        while data:  # a short write is followed by the error that cut it
+            data = data[os.write(self._fd, data) :]
+
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def remove(self) -> None:
         """Delete the log (the evaluation finished and wrote its summary)."""
