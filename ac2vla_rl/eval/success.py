@@ -234,9 +234,9 @@ def evaluate_success(
         ``{"task", "episodes", "seed", "successes", "success_rate", "ci95": [lo, hi]`` (Wilson)
         ``, "episode_seeds", "episode_success": [bool], "lengths": [int], "mean_length",
         "image_size", "max_steps", "wall_s", "resumed_episodes"}`` (``wall_s``: this call's
-        time; ``resumed_episodes``: the episodes read back from the log), plus, for the route keys the policy wrote, their
-        means per step over all episodes' steps (sums over the steps, divided by the number of
-        steps):
+        time; ``resumed_episodes``: the episodes read back from the log), plus, for the route
+        keys the policy wrote, their means per step over all episodes' steps (sums over the
+        steps, divided by the number of steps):
 
         - ``flops_per_step``: ``("route", "flops")``, the FLOPs the policy counted for a step;
         - ``cache_hit_rate``: ``("route", "cache_hit")``, cache hits *per step*, i.e. the share
@@ -282,11 +282,10 @@ def evaluate_success(
 
     by_index = dict(done)
     try:
-        if workers == 1 or len(todo) <= 1:
-            if todo:
-                got = _run_episodes(policy, task, todo, seed, env_options, on_episode=finished)
-                by_index.update(zip(todo, got, strict=True))
-        else:
+        if todo and workers == 1:
+            got = _run_episodes(policy, task, todo, seed, env_options, on_episode=finished)
+            by_index.update(zip(todo, got, strict=True))
+        elif todo:  # in workers (1 thread each), as an uninterrupted run does
             # blocks of a few episodes, so the bar moves while the workers run
             size = max(1, math.ceil(len(todo) / (4 * workers)))
             blocks = [todo[k : k + size] for k in range(0, len(todo), size)]
