@@ -1,8 +1,9 @@
 """Shared test set-up.
 
 The suite runs on ``pytest-xdist`` workers (``addopts`` in ``pyproject.toml``: one per core, at
-most 4, each test module on one worker, ``--dist loadscope``). Modules that hold slow tests are
-collected first, so that the workers start on the long ones and the short ones fill in after.
+most 4, each test module on one worker, ``--dist loadscope --no-loadscope-reorder``). The
+longest modules are collected first (:data:`LONGEST_FIRST`), so that the workers start on them
+and the short ones fill in after.
 """
 
 import pytest

@@ -114,7 +114,7 @@ def _newest_write(root: Path) -> float:
     return newest
 
 
-def _killed_chain(cmd: list[str], out: Path, rng, timeout=600) -> int:
+def _killed_chain(cmd: list[str], out: Path, rng, timeout=600) -> list[bool]:
     """Start ``cmd``, wait until it has written something under ``out`` (so that the chain
     advances), then SIGKILL it a random 0-1 s later; ``KILLS`` times, checking every file under
     ``out`` after each kill; then run it to the end. Returns whether each kill was real (a run

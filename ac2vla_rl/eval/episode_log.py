@@ -5,11 +5,11 @@ The log is a JSON-lines file. Its first line is a header, ``{"format": 1, "key":
 where ``key`` says which evaluation wrote it (task, seeds, image size, policy checkpoint
 digests, routing options, ...); each later line is one finished episode,
 ``{"index": i, "success": bool, "length": int, "stats": {...}}``, appended (one unbuffered
-write) and ``fsync``-ed as soon as the episode ends. A process killed at any point leaves at most a
-partial last line, which :class:`EpisodeLog` ignores when it reopens the file. A log whose
-key differs from the run's (another checkpoint, other options) is from another evaluation:
-it is discarded with a warning, and the run starts over (as a rerun of a finished evaluation
-does, which overwrites its summary).
+write) and ``fsync``-ed as soon as the episode ends. A process killed at any point leaves at
+most a partial last line, which :class:`EpisodeLog` ignores when it reopens the file. A log
+whose key differs from the run's (another checkpoint, other options) is from another
+evaluation: it is discarded with a warning, and the run starts over (as a rerun of a finished
+evaluation does, which overwrites its summary).
 
 Examples:
     >>> import tempfile, pathlib
@@ -17,6 +17,7 @@ Examples:
     >>> path = pathlib.Path(tempfile.mkdtemp()) / "Lift.episodes.jsonl"
     >>> log = EpisodeLog(path, {"task": "Lift", "seed": 0})
     >>> log.add(0, (True, 42, {"flops_per_step": 1e6}))
+    >>> log.close()
     >>> EpisodeLog(path, {"task": "Lift", "seed": 0}).done
     {0: (True, 42, {'flops_per_step': 1000000.0})}
     >>> EpisodeLog(path, {"task": "Lift", "seed": 1}).done  # another run's log: discarded
@@ -68,9 +69,8 @@ class EpisodeLog:
     Args:
         path: the log file; it is created with the first :meth:`add`.
         key: what identifies the evaluation (JSON-serialisable; other values count by their
-            ``repr``). An existing log with the same
-            key is resumed; one with another key, or one that cannot be read, is discarded
-            with a warning.
+            ``repr``). An existing log with the same key is resumed; one with another key, or
+            one that cannot be read, is discarded with a warning.
 
     Attributes:
         done: ``{episode index: (success, length, stats)}`` read back from the log.
