@@ -42,25 +42,31 @@ log = logging.getLogger(__name__)
 EpisodeResult = tuple[bool, int, dict[str, float]]
 
 
+_DIGESTS: dict[tuple[str, float, int], str] = {}
+
+
 def file_digest(path: str | os.PathLike | None) -> str | None:
-    """The SHA-256 of a file's bytes (``None`` for ``None``): what identifies a checkpoint in a
-    resume key, so that a retrained checkpoint at the same path does not resume an old run.
+    """SHA-256 (16 hex digits) of a file's bytes, memoised on its path, mtime and size
+    (``None`` for ``None``): what identifies a checkpoint in a resume key (an evaluation's
+    episode log, a stored block of the tables suite), so that a retrained checkpoint at the
+    same path does not resume an old run.
 
     Examples:
         >>> import tempfile
         >>> from ac2vla_rl.eval.episode_log import file_digest
         >>> with tempfile.NamedTemporaryFile() as f:
         ...     _ = f.write(b"abc"); f.flush()
-        ...     file_digest(f.name)[:12]
-        'ba7816bf8f01'
+        ...     file_digest(f.name)
+        'ba7816bf8f01cfea'
     """
     if path is None:
         return None
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    p = Path(path)
+    st = p.stat()
+    key = (str(p.resolve()), st.st_mtime, st.st_size)
+    if key not in _DIGESTS:
+        _DIGESTS[key] = hashlib.sha256(p.read_bytes()).hexdigest()[:16]
+    return _DIGESTS[key]
 
 
 class EpisodeLog:

@@ -52,7 +52,6 @@ Examples:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -68,6 +67,7 @@ from typing import Any
 
 import torch
 
+from ac2vla_rl.eval.episode_log import file_digest
 from ac2vla_rl.eval.success import _run_episodes, wilson_interval
 from ac2vla_rl.eval.timing import TimedPolicy
 from ac2vla_rl.keys import CACHE_HIT, LAYER_MASK, POLICY_MS, TOKEN_MASK
@@ -155,24 +155,11 @@ class Setting:
         return {
             "name": self.name,
             "dense": self.dense,
-            "teacher": _file_hash(teacher),
-            "router": None if router is None else _file_hash(router),
+            "teacher": file_digest(teacher),
+            "router": file_digest(router),
             "routing": dict(sorted(self.routing.items())),
             "ensemble": self.ensemble,
         }
-
-
-_HASHES: dict[tuple[str, float, int], str] = {}
-
-
-def _file_hash(path: str | os.PathLike) -> str:
-    """SHA-256 (16 hex digits) of a file, memoised on its path, mtime and size."""
-    p = Path(path)
-    st = p.stat()
-    key = (str(p.resolve()), st.st_mtime, st.st_size)
-    if key not in _HASHES:
-        _HASHES[key] = hashlib.sha256(p.read_bytes()).hexdigest()[:16]
-    return _HASHES[key]
 
 
 def _knob_name(method: str, knobs: Mapping[str, Any]) -> str:
