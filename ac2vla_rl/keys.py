@@ -25,6 +25,7 @@ __all__ = [
     "LAYER_MASK",
     "LAYER_PROBS",
     "POLICY_MS",
+    "REFERENCE_MS",
     "P_CACHE",
     "P_FULL",
     "ROUTE_KEYS",
@@ -54,6 +55,8 @@ ROUTE_KEYS = (CACHE_REQUEST, CACHE_HIT, TOKEN_MASK, LAYER_MASK, FLOPS)
 
 #: the policy's wall time on the step in ms (ac2vla_rl.eval.TimedPolicy)
 POLICY_MS = ("timing", "policy_ms")
+#: a reference policy's wall time on the same observation, in ms (ac2vla_rl.eval.PairedTimedPolicy)
+REFERENCE_MS = ("timing", "reference_ms")
 
 #: the action-context keys the router reads (ActionContextTransform + StepCounter)
 CONTEXT_KEYS = ("prev_action", "action_delta_norm", "step_count")

@@ -274,6 +274,7 @@ def test_modes_parse_to_axes():
         "fastv-style",
         "visual-similarity-cache",
         "static-layer-drop",
+        "chunk-stride",
     }
 
 

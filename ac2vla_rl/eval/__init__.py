@@ -10,11 +10,12 @@ from ac2vla_rl.eval.success import (
     wilson_interval,
 )
 from ac2vla_rl.eval.suite import Setting, SuiteOptions, run_suite
-from ac2vla_rl.eval.timing import TimedPolicy
+from ac2vla_rl.eval.timing import PairedTimedPolicy, TimedPolicy
 
 __all__ = [
     "BlindPolicy",
     "EpisodeLog",
+    "PairedTimedPolicy",
     "Setting",
     "SuiteOptions",
     "TimedPolicy",

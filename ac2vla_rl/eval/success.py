@@ -41,7 +41,15 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from ac2vla_rl.eval.episode_log import EpisodeLog, EpisodeResult
-from ac2vla_rl.keys import CACHE_HIT, CACHE_REQUEST, FLOPS, LAYER_MASK, POLICY_MS, TOKEN_MASK
+from ac2vla_rl.keys import (
+    CACHE_HIT,
+    CACHE_REQUEST,
+    FLOPS,
+    LAYER_MASK,
+    POLICY_MS,
+    REFERENCE_MS,
+    TOKEN_MASK,
+)
 
 __all__ = ["episode_log_path", "evaluate_success", "make_eval_env", "wilson_interval"]
 
@@ -104,6 +112,10 @@ def _route_stats(td: TensorDictBase) -> dict[str, float]:
         stats["layers_run"] = float(td[LAYER_MASK].float().sum())
     if POLICY_MS in keys:
         stats["latency_ms"] = float(td[POLICY_MS].double().sum())
+    if REFERENCE_MS in keys:
+        stats["reference_latency_ms"] = float(td[REFERENCE_MS].double().sum())
+    if ("next", "perturbed") in keys:  # the perturbed suite: steps the object was displaced on
+        stats["perturbed_steps"] = float(td["next", "perturbed"].sum())
     return stats
 
 
@@ -250,7 +262,12 @@ def evaluate_success(
         - ``latency_ms``: the policy's wall time per step in ms (``("timing", "policy_ms")``,
           written by :class:`~ac2vla_rl.eval.TimedPolicy`), a mean: cache-hit steps are short;
         - ``layers_run``: backbone layers executed per step (``("route", "layer_mask")`` set
-          entries; 0 on a cache hit).
+          entries; 0 on a cache hit);
+        - ``reference_latency_ms`` and ``speedup``: with a
+          :class:`~ac2vla_rl.eval.PairedTimedPolicy`, the reference's mean wall time per step on
+          the same observations, and its ratio to ``latency_ms``;
+        - ``perturbed_episodes``: on a perturbed env (``env_kwargs={"perturb": ...}``), the
+          episodes whose object was displaced (an episode that ends or grasps first is not).
 
         A policy with ``needs_cache`` True gets its ``cache_transform()`` appended to each env.
     """
@@ -324,9 +341,13 @@ def evaluate_success(
         "wall_s": time.perf_counter() - start,
         "resumed_episodes": len(done),
     }
-    for stat in sorted(set().union(*stats)):  # per step, over all episodes' steps
+    for stat in sorted(set().union(*stats) - {"perturbed_steps"}):  # per step, over all steps
         steps = sum(n for st, n in zip(stats, lengths, strict=True) if stat in st)
         summary[stat] = sum(st[stat] for st in stats if stat in st) / max(steps, 1)
+    if any("perturbed_steps" in st for st in stats):  # episodes whose object was displaced
+        summary["perturbed_episodes"] = sum(st.get("perturbed_steps", 0.0) > 0 for st in stats)
+    if "reference_latency_ms" in summary and summary.get("latency_ms"):
+        summary["speedup"] = summary["reference_latency_ms"] / summary["latency_ms"]
     if json_path is not None:
         path = Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

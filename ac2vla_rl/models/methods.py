@@ -20,7 +20,10 @@ The methods:
   vision tokens the cognition (last) token attends to most, for the remaining layers;
 - :class:`SimilarityCacheGates` (``"visual-similarity-cache"``): always request, with a key from
   the pooled vision features alone (no action cue: the delta bin is always 0);
-- :class:`StaticDropGates` (``"static-layer-drop"``): the same layers skipped at every step.
+- :class:`StaticDropGates` (``"static-layer-drop"``): the same layers skipped at every step;
+- :class:`ChunkStrideGates` (``"chunk-stride"``): no gates; the dense teacher plans every
+  ``stride`` steps and its chunk runs open loop in between
+  (:mod:`ac2vla_rl.models.chunk_stride`).
 
 Examples:
     >>> from ac2vla_rl.models.methods import gate_source
@@ -49,6 +52,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "BackboneOut",
+    "ChunkStrideGates",
     "FastVGates",
     "GateSource",
     "Gates",
@@ -279,12 +283,19 @@ class StaticDropGates(GateSource):
         return routed.static_layer_mask.expand(n, routed.config.n_layers).clone()
 
 
+class ChunkStrideGates(GateSource):
+    """Chunk-stride (no router, no gates): :meth:`~ac2vla_rl.models.routed.RoutedVLA.step`
+    hands its steps to :func:`~ac2vla_rl.models.chunk_stride.chunk_stride_step`, which plans
+    with the dense teacher every ``stride`` steps and runs nothing in between."""
+
+
 _SOURCES: dict[str, type[GateSource]] = {
     "ac2": RouterGates,
     "visual-only": RouterGates,
     "fastv-style": FastVGates,
     "visual-similarity-cache": SimilarityCacheGates,
     "static-layer-drop": StaticDropGates,
+    "chunk-stride": ChunkStrideGates,
 }
 
 

@@ -63,6 +63,7 @@ from ac2vla_rl.models.cache import (
     vision_pool,
     vision_pool_stats,
 )
+from ac2vla_rl.models.chunk_stride import chunk_stride_step
 from ac2vla_rl.models.compaction import (
     _cell_sizes,
     cell_key_bias,
@@ -255,6 +256,11 @@ class RoutedVLA(nn.Module):
             raise ValueError(f"num_layers_skipped must be in [0, {L - 1}], got {n}")
         if not 0 <= routing.prune_after < L:
             raise ValueError(f"prune_after must be in [0, {L - 1}], got {routing.prune_after}")
+        if routing.method == "chunk-stride" and routing.stride > cfg.chunk_len:
+            raise ValueError(
+                f"stride must be in [1, {cfg.chunk_len}] (the teacher's chunk holds "
+                f"{cfg.chunk_len} actions), got {routing.stride}"
+            )
         if routing.method == "fastv-style" and not 0 <= routing.fastv_layer < L:
             raise ValueError(f"fastv_layer must be in [0, {L - 1}], got {routing.fastv_layer}")
         for layer in routing.static_drop or ():
@@ -283,8 +289,8 @@ class RoutedVLA(nn.Module):
 
     @property
     def cache_slots(self) -> int:
-        """Cache slots ``K`` per env."""
-        return self.routing.cache_slots
+        """Cache slots ``K`` per env (chunk-stride keeps its one chunk in one slot)."""
+        return 1 if self.method == "chunk-stride" else self.routing.cache_slots
 
     def rekey(self, *, hash_bits: int | None = None, delta_max_norm: float | None = None) -> None:
         """Change the cache key's resolution: the vision hash's sign bits and the top of the
@@ -505,6 +511,8 @@ class RoutedVLA(nn.Module):
                 "the cache axis is on but no cache state was given: add "
                 "CognitionCacheTransform(slots, feature_dim) to the env"
             )
+        if self.method == "chunk-stride" and "cache" in axes:  # nothing of the below runs
+            return self._chunk_stride(pixels, proprio, task_id, cache, generator, ddim_steps)
         flops = torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64)
         fast = t._fast()
         if fast is None:
@@ -693,6 +701,46 @@ class RoutedVLA(nn.Module):
         if timer is not None:
             timer.lap("output")
         return out
+
+    def _chunk_stride(
+        self,
+        pixels: torch.Tensor,
+        proprio: torch.Tensor,
+        task_id: torch.Tensor,
+        cache: CacheState,
+        generator: torch.Generator | None,
+        ddim_steps: int | None,
+    ) -> RoutedStep:
+        """The ``"chunk-stride"`` method's step (:mod:`ac2vla_rl.models.chunk_stride`): a step
+        that plans keeps every token and layer; one that executes its stored chunk reports a
+        cache request and hit, no tokens, no layers and 0 FLOPs."""
+        cfg = self.config
+        out = chunk_stride_step(
+            self.teacher,
+            self.routing.stride,
+            pixels,
+            proprio,
+            task_id,
+            cache,
+            generator=generator,
+            ddim_steps=ddim_steps,
+        )
+        b = pixels.shape[0]
+        ran, reuse = out.plan[:, None], ~out.plan[:, None]
+        tokens, layers = ran.expand(b, cfg.n_vision).clone(), ran.expand(b, cfg.n_layers).clone()
+        return RoutedStep(
+            chunk=out.chunk,
+            z=out.z,
+            p_cache=reuse.float(),
+            token_scores=tokens.float(),
+            layer_probs=layers.float(),
+            request=reuse,
+            hit=reuse,
+            token_mask=tokens,
+            layer_mask=layers,
+            flops=out.flops[:, None].float(),
+            cache=out.cache,
+        )
 
     def _graph_state(self) -> tuple:
         """What the compiled routed stages read from the model besides tensors (the ``state``

@@ -19,7 +19,7 @@ Examples:
     >>> RoutingConfig(method="fastv")
     Traceback (most recent call last):
     ...
-    ValueError: unknown method 'fastv'; accepted: ac2, fastv-style, static-layer-drop, visual-only, visual-similarity-cache
+    ValueError: unknown method 'fastv'; accepted: ac2, chunk-stride, fastv-style, static-layer-drop, visual-only, visual-similarity-cache
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ METHODS: dict[str, tuple[str, ...]] = {
     "fastv-style": ("tokens",),
     "visual-similarity-cache": ("cache",),
     "static-layer-drop": ("layers",),
+    "chunk-stride": ("cache",),
 }
 #: how kept vision tokens weigh in attention (RoutingConfig.token_weighting)
 TOKEN_WEIGHTINGS = ("none", "cells")
@@ -79,12 +80,14 @@ class RoutingConfig:
     """
 
     #: who decides the gates: "ac2" (the action-prior router), "visual-only" (the router without
-    #: its action-context inputs), "fastv-style", "visual-similarity-cache", "static-layer-drop"
+    #: its action-context inputs), "fastv-style", "visual-similarity-cache", "static-layer-drop",
+    #: "chunk-stride" (the dense teacher plans every ``stride`` steps, its chunk runs open loop
+    #: in between: :mod:`ac2vla_rl.models.chunk_stride`)
     method: str = field(
         default="ac2",
         metadata={
             "help": "routing method: ac2, visual-only, fastv-style, visual-similarity-cache, "
-            "static-layer-drop"
+            "static-layer-drop, chunk-stride"
         },
     )
     #: the axes on: "routed" (cache, tokens, layers), "dense" (none), one axis, or "a+b"
@@ -177,6 +180,15 @@ class RoutingConfig:
     static_drop: list[int] | None = field(
         default=None, metadata={"help": "static-layer-drop: layers skipped (none: default)"}
     )
+    #: chunk-stride: the dense teacher plans on an episode's first step and every ``stride``
+    #: steps after it; the steps in between execute its chunk (1: dense; at most the chunk's
+    #: length, checked against the teacher)
+    stride: int = field(
+        default=8,
+        metadata={
+            "help": "chunk-stride: re-plan every this many steps (execute the chunk between)"
+        },
+    )
     #: visual-similarity-cache: sign bits of its vision-only hash
     similarity_bits: int = field(default=8, metadata={"help": "visual-similarity-cache: hash bits"})
 
@@ -220,6 +232,10 @@ class RoutingConfig:
             raise ValueError(f"cache_slots must be >= 1, got {self.cache_slots}")
         if self.fastv_layer < 0:
             raise ValueError(f"fastv_layer must be >= 0, got {self.fastv_layer}")
+        if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
+            raise ValueError(
+                f"stride must be an int >= 1 (1: plan every step), got {self.stride!r}"
+            )
         if not 1 <= self.similarity_bits <= 62:
             raise ValueError(f"similarity_bits must be in [1, 62], got {self.similarity_bits}")
         if self.static_drop is not None:
