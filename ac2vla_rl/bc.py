@@ -42,7 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
-from ac2vla_rl.models.vla import DenseVLA, check_token_drop
+from ac2vla_rl.models.vla import TOKEN_KEEP_DRAWS, DenseVLA, check_layer_drop, check_token_drop
 from ac2vla_rl.policy.dense import load_dense_vla
 
 __all__ = [
@@ -267,8 +267,19 @@ class BCOptions:
     )
     token_keep: list[float] = _option(
         help="range (low high) of the kept share of vision tokens for --token-drop's samples, "
-        "drawn uniformly once per step",
+        "drawn uniformly (once per step or per sample: --token-keep-draw)",
         default_factory=lambda: [0.3, 0.9],
+    )
+    token_keep_draw: str = _option(
+        "step",
+        "how --token-keep's share is drawn: step (once per step for all its samples, the first "
+        "recipe) or sample (per sample)",
+    )
+    layer_drop: float = _option(
+        0.0,
+        "stochastic depth: each sample skips backbone block l with probability "
+        "layer_drop * l / (L - 1) (the last block: layer_drop), through the residual-skip path "
+        "the router's layer skipping uses, so the teacher tolerates skipped layers (0: off)",
     )
     task_weights: list[float] | None = _option(
         None,
@@ -378,6 +389,8 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "amp",
         "token_drop",
         "token_keep",
+        "token_keep_draw",
+        "layer_drop",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -523,6 +536,12 @@ def _train_steps(
     """Steps ``state.start .. opts.steps - 1``: log, check and checkpoint as ``opts`` says."""
     model, opt, history = state.model, state.optimizer, state.history
     check_token_drop(opts.token_drop, opts.token_keep)
+    check_layer_drop(opts.layer_drop)
+    if opts.token_keep_draw not in TOKEN_KEEP_DRAWS:
+        raise ValueError(
+            f"token_keep_draw must be one of {', '.join(TOKEN_KEEP_DRAWS)}, got "
+            f"{opts.token_keep_draw!r}"
+        )
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
@@ -549,7 +568,12 @@ def _train_steps(
             group["lr"] = lr
         with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=opts.amp):
             loss = model.loss(
-                batch, generator=gen, token_drop=opts.token_drop, token_keep=tuple(opts.token_keep)
+                batch,
+                generator=gen,
+                token_drop=opts.token_drop,
+                token_keep=tuple(opts.token_keep),
+                token_keep_draw=opts.token_keep_draw,
+                layer_drop=opts.layer_drop,
             )
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -33,7 +33,18 @@ from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.text import TextEmbedder
 from ac2vla_rl.models.vision import VisionEncoder
 
-__all__ = ["DenseVLA", "check_token_drop", "random_token_mask", "registered_instructions"]
+__all__ = [
+    "TOKEN_KEEP_DRAWS",
+    "DenseVLA",
+    "check_layer_drop",
+    "check_token_drop",
+    "random_token_mask",
+    "registered_instructions",
+    "stochastic_depth_mask",
+]
+
+#: how token-drop training draws the kept share: once per step for all its samples, or per sample
+TOKEN_KEEP_DRAWS = ("step", "sample")
 
 
 def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
@@ -53,20 +64,60 @@ def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
         )
 
 
+def check_layer_drop(layer_drop: float) -> None:
+    """Raise ``ValueError`` unless ``layer_drop`` (stochastic depth at the last block) is in
+    ``[0, 1)``."""
+    if not 0.0 <= layer_drop < 1.0:
+        raise ValueError(f"layer_drop must be in [0, 1) (0: off), got {layer_drop}")
+
+
 def random_token_mask(
-    batch: int, n_tokens: int, keep: float | int, generator: torch.Generator | None = None
+    batch: int,
+    n_tokens: int,
+    keep: float | int | torch.Tensor,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """A uniformly random keep mask ``[batch, n_tokens]`` bool with ``keep`` (share or count)
     tokens kept per row (:func:`~ac2vla_rl.models.compaction.topk_mask` on uniform scores):
-    the token-drop training of :meth:`DenseVLA.loss`.
+    the token-drop training of :meth:`DenseVLA.loss`. ``keep`` may be a float tensor
+    ``[batch]`` of shares, one per row (at least one token each).
 
     Examples:
         >>> import torch
         >>> from ac2vla_rl.models.vla import random_token_mask
         >>> random_token_mask(2, 10, 0.4, torch.Generator().manual_seed(0)).sum(-1).tolist()
         [4, 4]
+        >>> shares = torch.tensor([0.3, 0.9])
+        >>> random_token_mask(2, 10, shares, torch.Generator().manual_seed(0)).sum(-1).tolist()
+        [3, 9]
     """
-    return topk_mask(torch.rand(batch, n_tokens, generator=generator), keep)
+    scores = torch.rand(batch, n_tokens, generator=generator)
+    if not isinstance(keep, torch.Tensor):
+        return topk_mask(scores, keep)
+    k = (keep.reshape(-1) * n_tokens).round().long().clamp(1, n_tokens)
+    rank = scores.argsort(-1, descending=True).argsort(-1)
+    return rank < k[:, None]
+
+
+def stochastic_depth_mask(
+    batch: int, n_layers: int, layer_drop: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Stochastic depth (Huang et al. 2016, the linear decay rule): bool ``[batch, n_layers]``,
+    True for the blocks a sample runs; block ``l`` is skipped with probability
+    ``layer_drop * l / (n_layers - 1)`` (never the first, ``layer_drop`` at the last). A
+    skipped block is bypassed through its residual stream, the path the router's layer
+    skipping takes at inference (:func:`~ac2vla_rl.models.layer_skip.run_gated_blocks`).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.vla import stochastic_depth_mask
+        >>> m = stochastic_depth_mask(4000, 3, 0.5, torch.Generator().manual_seed(0))
+        >>> [round(1 - float(x), 1) for x in m.float().mean(0)]  # skip rate per block
+        [0.0, 0.2, 0.5]
+    """
+    check_layer_drop(layer_drop)
+    depth = torch.arange(n_layers, dtype=torch.float32) / max(n_layers - 1, 1)
+    return torch.rand(batch, n_layers, generator=generator) >= layer_drop * depth
 
 
 def registered_instructions(num_tasks: int) -> list[str]:
@@ -379,6 +430,8 @@ class DenseVLA(nn.Module):
         token_drop: float = 0.0,
         token_keep: tuple[float, float] = (0.3, 0.9),
         cells: bool = True,
+        token_keep_draw: str = "step",
+        layer_drop: float = 0.0,
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -393,28 +446,71 @@ class DenseVLA(nn.Module):
         call), run as the routed policy runs a pruned step (:meth:`compacted_z`, with the
         proportional attention bias when ``cells``). A teacher trained so tolerates the
         router's compaction; with ``token_drop=0`` nothing is drawn and the loss is the plain one.
+        ``token_keep_draw="sample"`` draws the kept share per sample instead of once per call.
+
+        Stochastic depth (``layer_drop`` > 0, an addition to the paper, off by default): every
+        sample skips block ``l`` with probability ``layer_drop * l / (L - 1)``
+        (:func:`stochastic_depth_mask`), bypassed through the residual stream as the router's
+        layer skipping is at inference (the same :meth:`gated_z` / :meth:`compacted_z` path).
+        With both off nothing is drawn and the loss is the plain one, bit for bit.
         """
         check_token_drop(token_drop, token_keep)
-        n_drop = round(token_drop * batch["pixels"].shape[0])
-        if not n_drop:
+        check_layer_drop(layer_drop)
+        if token_keep_draw not in TOKEN_KEEP_DRAWS:
+            raise ValueError(
+                f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
+            )
+        b = batch["pixels"].shape[0]
+        n_drop = round(token_drop * b)
+        layer_mask = None
+        if layer_drop > 0:
+            layer_mask = stochastic_depth_mask(b, self.config.n_layers, layer_drop, generator)
+            layer_mask = layer_mask.to(batch["pixels"].device)
+        if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
-            lo, hi = token_keep
             V = self.encode_vision(batch["pixels"])
             E, mask = self.embed_text(batch["task_id"])
             proprio = batch["proprio"]
-            u = float(torch.rand((), generator=generator))
-            keep = lo + (hi - lo) * u
-            token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
-            sub = mask[:n_drop] if mask is not None else None
-            z_drop, _ = self.compacted_z(
-                V[:n_drop], E[:n_drop], sub, proprio[:n_drop], token_mask, cells=cells
-            )
-            parts = [z_drop]
-            if n_drop < V.shape[0]:
+            parts = []
+            if n_drop:
+                keep = self._token_keep(n_drop, token_keep, token_keep_draw, generator)
+                token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
+                sub = mask[:n_drop] if mask is not None else None
+                z_drop, _ = self.compacted_z(
+                    V[:n_drop],
+                    E[:n_drop],
+                    sub,
+                    proprio[:n_drop],
+                    token_mask,
+                    None if layer_mask is None else layer_mask[:n_drop],
+                    cells=cells,
+                )
+                parts.append(z_drop)
+            if n_drop < b:
                 rest = mask[n_drop:] if mask is not None else None
-                parts.append(self.backbone_forward(V[n_drop:], E[n_drop:], rest, proprio[n_drop:]))
+                if layer_mask is None:
+                    parts.append(
+                        self.backbone_forward(V[n_drop:], E[n_drop:], rest, proprio[n_drop:])
+                    )
+                else:
+                    tokens, positions, kpm = self.assemble(
+                        V[n_drop:], E[n_drop:], rest, proprio[n_drop:]
+                    )
+                    z_rest, _ = self.gated_z(tokens, positions, kpm, layer_mask[n_drop:])
+                    parts.append(z_rest)
             z = torch.cat(parts)
         target = batch["action_chunk"].to(z.dtype)
         reps = self.config.head_repeats if repeats is None else repeats
         return self.head.loss(z, target, generator=generator, repeats=reps)
+
+    @staticmethod
+    def _token_keep(
+        n: int, token_keep: Sequence[float], draw: str, generator: torch.Generator | None
+    ) -> float | torch.Tensor:
+        """The kept share of token-drop training: one drawn for the call (``"step"``), or one
+        per sample ``[n]`` (``"sample"``), uniform in ``token_keep``."""
+        lo, hi = token_keep
+        if draw == "step":
+            return lo + (hi - lo) * float(torch.rand((), generator=generator))
+        return lo + (hi - lo) * torch.rand(n, generator=generator)
