@@ -11,6 +11,8 @@ Examples::
     python train/collect.py --out demos --episodes 50 --workers 2
     # the expert's success rate, 50 episodes per task, no images, nothing stored
     python train/collect.py --dry-run --episodes 50
+    # the same on the perturbed suite (a seeded mid-episode object displacement)
+    python train/collect.py --dry-run --episodes 50 --perturb default
 
 Load the result for training with :func:`ac2vla_rl.demos.load_demos`.
 """
@@ -27,6 +29,7 @@ import torch
 from ac2vla_rl.cli import parse_options as parse_options_of
 from ac2vla_rl.cli import run_cli
 from ac2vla_rl.demos import collect_demos
+from ac2vla_rl.envs.perturbation import PERTURB_HELP, resolve_perturbation
 from ac2vla_rl.envs.tasks import task_names
 
 __all__ = ["CollectOptions", "main", "parse_options"]
@@ -61,6 +64,7 @@ class CollectOptions:
             "help": "run the expert without images and without storing; report success per task"
         },
     )
+    perturb: str = field(default="none", metadata={"help": PERTURB_HELP})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
 
@@ -79,6 +83,9 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # keep stdout for the summary
     opts = parse_options(argv)
+    for task in opts.tasks:
+        resolve_perturbation(task, opts.perturb)  # a bad --perturb fails before any env starts
+    perturbed = opts.perturb.strip().lower() != "none"
     summary = collect_demos(
         None if opts.dry_run else opts.out,
         tasks=opts.tasks,
@@ -89,6 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
         noise=opts.noise,
         dry_run=opts.dry_run,
         progress=opts.progress,
+        env_kwargs={"perturb": opts.perturb} if perturbed else None,
     )
     json.dump(summary, sys.stdout, indent=1)
     sys.stdout.write("\n")

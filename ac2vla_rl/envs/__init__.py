@@ -1,7 +1,8 @@
 """Robosuite manipulation tasks as TorchRL environments.
 
 Importing this package sets ``MUJOCO_GL=egl`` when it is unset (before robosuite and MuJoCo are
-imported), so offscreen rendering works headless.
+imported), so offscreen rendering works headless. ``make_env(task, perturb="default")`` runs the
+perturbed suite (a seeded mid-episode object displacement; :mod:`ac2vla_rl.envs.perturbation`).
 
 Examples:
     >>> from ac2vla_rl.envs import TASKS, make_env
@@ -16,6 +17,12 @@ from ac2vla_rl.envs.rendering import ensure_gl_backend
 ensure_gl_backend()
 
 from ac2vla_rl.envs.experts import ExpertNoise, ScriptedExpert, make_expert_env  # noqa: E402
+from ac2vla_rl.envs.perturbation import (  # noqa: E402
+    DEFAULT_PERTURBATIONS,
+    Perturbation,
+    PerturbationEvent,
+    resolve_perturbation,
+)
 from ac2vla_rl.envs.robosuite_env import (  # noqa: E402
     IMAGE_SIZE_RANGE,
     PROPRIO_KEYS,
@@ -27,11 +34,14 @@ from ac2vla_rl.envs.robosuite_env import (  # noqa: E402
 from ac2vla_rl.envs.tasks import PLACEMENTS, TASKS, TaskSpec, get_task, task_names  # noqa: E402
 
 __all__ = [
+    "DEFAULT_PERTURBATIONS",
     "IMAGE_SIZE_RANGE",
     "PLACEMENTS",
     "PROPRIO_KEYS",
     "TASKS",
     "ExpertNoise",
+    "Perturbation",
+    "PerturbationEvent",
     "RobosuiteEnv",
     "RobosuiteWrapper",
     "TaskSpec",
@@ -40,5 +50,6 @@ __all__ = [
     "get_task",
     "make_env",
     "make_expert_env",
+    "resolve_perturbation",
     "task_names",
 ]

@@ -22,6 +22,13 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import ParallelEnv
 from torchrl.envs.common import _EnvPostInit, _EnvWrapper
 
+from ac2vla_rl.envs.perturbation import (
+    Perturbation,
+    PerturbationEvent,
+    apply_perturbation,
+    plan_perturbation,
+    resolve_perturbation,
+)
 from ac2vla_rl.envs.rendering import (
     EGL_HELP,
     _egl_get_current_context,
@@ -97,7 +104,9 @@ class RobosuiteWrapper(_EnvWrapper):
       only when ``pixels=True``), ``pixels_wrist`` uint8 ``[3, H, W]`` (when ``wrist_camera``),
       ``proprio`` float32 ``[P]`` (eef position, eef quaternion, gripper joint positions),
       ``object_state`` float32 (robosuite's privileged ``object-state``, for scripted experts),
-      ``task_id`` int64 ``[1]``, ``success`` bool ``[1]``;
+      ``task_id`` int64 ``[1]``, ``success`` bool ``[1]``; with ``perturb``, also
+      ``perturbed`` bool ``[1]`` (True on the output of the step at which the object was
+      displaced, False elsewhere and at reset; absent without ``perturb``);
     - out: ``reward`` float32 ``[1]`` (robosuite's), ``done``, ``terminated`` (success, when
       ``terminate_on_success``), ``truncated`` (``horizon`` reached, or the physics blew up:
       a MuJoCo instability warning or NaN/inf in the state, logged as a warning on the
@@ -120,7 +129,20 @@ class RobosuiteWrapper(_EnvWrapper):
         terminate_on_success: end the episode (``terminated``) on the first success.
         fast_render: turn multisampling and reflections off (about 3-4x faster software
             rendering; see :func:`ac2vla_rl.envs.rendering.apply_fast_render`).
+        perturb: the perturbed suite's mid-episode object displacement (see
+            :mod:`ac2vla_rl.envs.perturbation`): ``None``/``"none"`` (the standard suite),
+            ``"default"``, ``"steps=A-B,cm=LO-HI"``, a
+            :class:`~ac2vla_rl.envs.perturbation.Perturbation` or a dict. It happens at the
+            start of the drawn step, before that step's action is applied; what happened is in
+            :attr:`last_perturbation`.
         device: device of the output tensordicts.
+
+    Attributes:
+        perturbation: the resolved :class:`~ac2vla_rl.envs.perturbation.Perturbation`, or None.
+        last_perturbation: the current (or last) episode's
+            :class:`~ac2vla_rl.envs.perturbation.PerturbationEvent` (drawn at reset: its step,
+            distance and direction; then ``"applied"`` with the displacement, or ``"skipped"``
+            with the reason), or None without ``perturb``.
 
     Examples:
         >>> import robosuite
@@ -155,6 +177,7 @@ class RobosuiteWrapper(_EnvWrapper):
         horizon: int | None = None,
         terminate_on_success: bool = True,
         fast_render: bool = True,
+        perturb: Perturbation | dict[str, Any] | str | None = None,
         **kwargs,
     ):
         if env is not None:
@@ -166,6 +189,9 @@ class RobosuiteWrapper(_EnvWrapper):
         self._horizon_arg = horizon
         self.terminate_on_success = bool(terminate_on_success)
         self.fast_render = bool(fast_render)
+        self._perturb_arg = perturb
+        self.perturbation: Perturbation | None = None
+        self.last_perturbation: PerturbationEvent | None = None
         self._elapsed = 0
         self._rng = np.random.default_rng()
         #: episodes this env ended early because the physics blew up (see physics_instability)
@@ -182,6 +208,7 @@ class RobosuiteWrapper(_EnvWrapper):
     def _build_env(self, env, **kwargs):
         _quiet_robosuite()
         self.task = self._resolve_task(env, self._task_arg)
+        self.perturbation = resolve_perturbation(self.task, self._perturb_arg)
         self._task_id = np.array([self.task.task_id], dtype=np.int64)
         if self.camera is None:
             self.camera = self.task.camera
@@ -239,6 +266,10 @@ class RobosuiteWrapper(_EnvWrapper):
             shape=(),
             device=self.device,
         )
+        if self.perturbation is not None:
+            observation["perturbed"] = Categorical(
+                2, shape=(1,), dtype=torch.bool, device=self.device
+            )
         for key in ("pixels", "pixels_wrist"):
             if key in td.keys():
                 observation[key] = Bounded(
@@ -315,14 +346,21 @@ class RobosuiteWrapper(_EnvWrapper):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self._make_gl_current()
-        with _numpy_global_seed(int(self._rng.integers(2**31 - 1))):
+        # one draw from self._rng per reset, whatever perturb is: the scene is the same with and
+        # without the perturbed suite's disturbance, which is drawn from this seed too
+        seed = int(self._rng.integers(2**31 - 1))
+        with _numpy_global_seed(seed):
             self._env.reset()
         # robosuite computes its sensors in registration order through a per-step cache; on
         # reset, some read the cache before it is filled (PickPlaceCan's can-to-gripper pose
         # comes out as zeros). A second, forced pass reads them all right.
         obs = self._env._get_observations(force_update=True)
         self._elapsed = 0
-        out = self._read_obs(obs)
+        extra = None
+        if self.perturbation is not None:
+            self.last_perturbation = plan_perturbation(self.perturbation, seed)
+            extra = {"perturbed": torch.zeros(1, dtype=torch.bool)}
+        out = self._read_obs(obs, extra=extra)
         out.update(self.full_done_spec.zero())
         return out
 
@@ -349,6 +387,7 @@ class RobosuiteWrapper(_EnvWrapper):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = self._check_action(tensordict.get("action"))
         self._make_gl_current()
+        perturbed = self._maybe_perturb()
         before = self._instability_counts()
         obs, reward, _, _ = self._env.step(action)
         self._elapsed += 1
@@ -366,7 +405,28 @@ class RobosuiteWrapper(_EnvWrapper):
             "truncated": torch.from_numpy(np.array([truncated])),
             "done": torch.from_numpy(np.array([terminated or truncated])),
         }
+        if perturbed is not None:
+            extra["perturbed"] = torch.from_numpy(np.array([perturbed]))
         return self._read_obs(obs, success, extra)
+
+    def _maybe_perturb(self) -> bool | None:
+        """Apply the episode's disturbance when this step is its step (before the action):
+        whether it moved the object, or None without ``perturb``."""
+        event = self.last_perturbation
+        if self.perturbation is None or event is None:
+            return None
+        if event.status != "pending" or self._elapsed != event.step:
+            return False
+        moved = apply_perturbation(self.task, self._env, event)
+        if moved:
+            logger.debug(
+                "%s: object displaced at step %d by %s m (%s)",
+                self.task.name,
+                event.step,
+                np.round(event.displacement, 4).tolist(),
+                event.kind,
+            )
+        return moved
 
     def _instability_counts(self) -> tuple[int, ...]:
         number = self._env.sim.data._data.warning.number  # [mjNWARNING] counts
@@ -470,9 +530,15 @@ class _RobosuiteEnvMeta(_EnvPostInit):
 
 
 def _validate_build_args(
-    task, robot: str = "Panda", image_size: int = 84, placement: str = "wide", **_: Any
+    task,
+    robot: str = "Panda",
+    image_size: int = 84,
+    placement: str = "wide",
+    perturb: Any = None,
+    **_: Any,
 ) -> TaskSpec:
     spec = get_task(task)
+    resolve_perturbation(spec, perturb)  # raises on a bad perturb, naming what is accepted
     import robosuite
 
     if robot not in robosuite.ALL_ROBOTS:
@@ -512,6 +578,9 @@ class RobosuiteEnv(RobosuiteWrapper, metaclass=_RobosuiteEnvMeta):
         terminate_on_success: end the episode on the first success (default ``True``).
         reward_shaping: robosuite's dense shaped reward instead of the sparse one.
         fast_render: multisampling and reflections off (default ``True``).
+        perturb: the perturbed suite's mid-episode object displacement (default ``None``, the
+            standard suite; see :class:`RobosuiteWrapper` and
+            :mod:`ac2vla_rl.envs.perturbation`). Passed on to ``ParallelEnv`` workers.
         num_workers: ``> 1`` returns a :class:`~torchrl.envs.ParallelEnv` of that many env
             processes (started with ``mp_start_method``, ``"spawn"`` by default: ``"fork"``
             hangs creating GL contexts unless ``LP_NUM_THREADS=0``).
@@ -522,7 +591,8 @@ class RobosuiteEnv(RobosuiteWrapper, metaclass=_RobosuiteEnvMeta):
 
     Raises:
         KeyError: unknown task.
-        ValueError: unknown robot, image size out of range, unknown placement; at ``step``, an
+        ValueError: unknown robot, image size out of range, unknown placement, a bad
+            ``perturb``; at ``step``, an
             action of the wrong shape or dtype, or containing NaN/inf.
         RuntimeError: offscreen rendering is unavailable (the message says what to install).
 
@@ -552,10 +622,13 @@ class RobosuiteEnv(RobosuiteWrapper, metaclass=_RobosuiteEnvMeta):
         terminate_on_success: bool = True,
         reward_shaping: bool = False,
         fast_render: bool = True,
+        perturb: Perturbation | dict[str, Any] | str | None = None,
         env_kwargs: dict[str, Any] | None = None,
         **kwargs,
     ):
-        spec = _validate_build_args(task, robot=robot, image_size=image_size, placement=placement)
+        spec = _validate_build_args(
+            task, robot=robot, image_size=image_size, placement=placement, perturb=perturb
+        )
         if horizon is not None and (isinstance(horizon, bool) or int(horizon) < 1):
             raise ValueError(f"horizon must be a positive number of steps, got {horizon!r}")
         if control_freq <= 0:
@@ -582,6 +655,7 @@ class RobosuiteEnv(RobosuiteWrapper, metaclass=_RobosuiteEnvMeta):
             horizon=spec.horizon if horizon is None else int(horizon),
             terminate_on_success=terminate_on_success,
             fast_render=fast_render,
+            perturb=perturb,
             **kwargs,
         )
 

@@ -2,7 +2,7 @@
 
 - :mod:`ac2vla_rl.viz.rerun`: :class:`RerunLogger` (live, step by step), :func:`log_rollout`
   (after the fact), :func:`make_blueprint` (the viewer layout) and the documented entity paths
-  (:data:`ENTITY_PATHS`).
+  (:data:`ENTITY_PATHS`; :data:`EVENT_PATHS` on the perturbed suite).
 - :mod:`ac2vla_rl.viz.record`: closed-loop recording of the dense teacher or the routed policy
   and replay of stored rollouts (what ``python -m ac2vla_rl.viz`` runs).
 
@@ -14,6 +14,7 @@ Examples:
 
 from ac2vla_rl.viz.rerun import (
     ENTITY_PATHS,
+    EVENT_PATHS,
     STEP_ENTITY_PATHS,
     TIMELINES,
     RerunLogger,
@@ -28,6 +29,7 @@ from ac2vla_rl.viz.rerun import (
 
 __all__ = [
     "ENTITY_PATHS",
+    "EVENT_PATHS",
     "STEP_ENTITY_PATHS",
     "TIMELINES",
     "RerunLogger",

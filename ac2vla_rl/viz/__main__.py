@@ -5,6 +5,7 @@ Usage::
     python -m ac2vla_rl.viz record --task Lift --mode dense --episodes 2 --out run.rrd
     python -m ac2vla_rl.viz record --task Lift --mode dense routed --router router.pt --spawn
     python -m ac2vla_rl.viz record --task Lift --save-rollouts rollouts   # also keep the data
+    python -m ac2vla_rl.viz record --task Lift --perturb default          # the perturbed suite
     python -m ac2vla_rl.viz rollouts --out replay.rrd                     # replay stored rollouts
     rerun run.rrd                                                         # open a recording
 
@@ -27,6 +28,7 @@ import torch
 
 import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options, run_cli
+from ac2vla_rl.envs.perturbation import PERTURB_HELP
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy.routed import resolve_router
 
@@ -69,6 +71,7 @@ class RecordOptions:
         default=None, metadata={"help": "also store the rollouts here (one folder per mode)"}
     )
     threads: int = field(default=2, metadata={"help": "torch threads"})
+    perturb: str = field(default="none", metadata={"help": PERTURB_HELP})
 
 
 @dataclass
@@ -115,6 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
             spawn=opts.spawn,
             max_steps=opts.max_steps,
             save_rollouts=opts.save_rollouts,
+            perturb=opts.perturb,
         )
         for mode, res in results.items():
             print(

@@ -181,7 +181,7 @@ def record_episode(
         td = env.step(policy(td))
         length += 1
         if logger is not None:
-            logger.log_step(td)
+            logger.log_step(td, event=_perturbation_text(env, td))
         if keep:
             steps.append(td)
         success = success or bool(td["next", "success"].any())
@@ -198,6 +198,24 @@ def record_episode(
     }
 
 
+def _perturbation_text(env: EnvBase, td: TensorDictBase) -> str | None:
+    """The event text of a perturbed step (what the env's ``last_perturbation`` says), or None."""
+    flag = td.get(("next", "perturbed"), None)
+    if flag is None or not bool(flag.any()):
+        return None
+    event = getattr(env.base_env, "last_perturbation", None)
+    if event is None or event.displacement is None:
+        return None
+    dx, dy, dz = (100.0 * float(v) for v in event.displacement)
+    what = {"hinge": "door pushed back toward closed", "frame": "door moved"}.get(
+        event.kind, "object displaced"
+    )
+    return (
+        f"{what} at episode step {event.step}: {100.0 * event.distance:.1f} cm "
+        f"(dx {dx:+.1f}, dy {dy:+.1f}, dz {dz:+.1f} cm)"
+    )
+
+
 def record(
     task: str | int,
     policies: Mapping[str, Any],
@@ -208,6 +226,7 @@ def record(
     spawn: bool = False,
     max_steps: int | None = None,
     save_rollouts: str | os.PathLike | None = None,
+    perturb: Any = None,
 ) -> dict[str, dict[str, Any]]:
     """Record ``episodes`` closed-loop episodes of each policy (by method name) into one recording.
 
@@ -227,6 +246,10 @@ def record(
         max_steps: episode step limit (the task's horizon when None).
         save_rollouts: also store each method's episodes (concatenated in time) as a memmapped
             TensorDict in ``save_rollouts/<method>`` (replay with :func:`replay`).
+        perturb: the perturbed suite's object displacement (``None``/``"none"``: the standard
+            suite; ``"default"``, ``"steps=A-B,cm=LO-HI"``, ...; see
+            :func:`ac2vla_rl.envs.perturbation.resolve_perturbation`). The step at which the
+            object moved is logged as an event (``events/perturbed``).
 
     Returns:
         method -> ``{"successes": [bool], "lengths": [int], "wall_s": float}``.
@@ -235,11 +258,18 @@ def record(
         raise ValueError("record needs at least one policy (method name -> policy)")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    from ac2vla_rl.envs.perturbation import resolve_perturbation
+
+    perturbation = resolve_perturbation(task, perturb)  # raises on a bad perturb, early
+    env_kwargs = {} if perturbation is None else {"perturb": perturbation}
     methods = list(policies)
     prefixes = _prefixes(methods)
     rec = open_recording(None if spawn else out, spawn=spawn, methods=prefixes)
     try:
-        envs = {m: make_record_env(task, p, max_steps=max_steps) for m, p in policies.items()}
+        envs = {
+            m: make_record_env(task, p, max_steps=max_steps, **env_kwargs)
+            for m, p in policies.items()
+        }
         loggers = {
             m: RerunLogger(rec, method=prefix) for m, prefix in zip(methods, prefixes, strict=True)
         }

@@ -35,6 +35,14 @@ Entity paths (under ``<method>/`` when a ``method`` is given, e.g. ``dense/camer
                            end (length, success)
 =========================  ==================================================================
 
+On the perturbed suite (:mod:`ac2vla_rl.envs.perturbation`), a step whose ``("next",
+"perturbed")`` is True also logs (:data:`EVENT_PATHS`; absent from standard-suite recordings):
+
+=========================  ==================================================================
+``events/perturbed``       text log (level ``WARN``) at that step: "object displaced ..."
+``gates/perturbed``        a point at 1.0 at that step, drawn in the layer-gates plot
+=========================  ==================================================================
+
 Timelines: ``step`` (a global, increasing step index across a recording's episodes, so episodes
 never overlap), ``episode`` (episode index) and ``episode_step`` (step within the episode).
 
@@ -95,6 +103,7 @@ from ac2vla_rl.keys import (
 
 __all__ = [
     "ENTITY_PATHS",
+    "EVENT_PATHS",
     "STEP_ENTITY_PATHS",
     "TIMELINES",
     "RerunLogger",
@@ -124,6 +133,11 @@ ENTITY_PATHS: dict[str, str] = {
     "prev_action": "prev_action (a(t-1))",
     "episode": "episode boundaries and the task's instruction (text log)",
 }
+#: entity paths logged only at a perturbed step (the perturbed suite's object displacement)
+EVENT_PATHS: dict[str, str] = {
+    "events/perturbed": "text log at the step the task object was displaced",
+    "gates/perturbed": "a point at 1.0 at that step, in the layer-gates plot",
+}
 #: the entity paths that receive data at every logged step (all but ``episode``)
 STEP_ENTITY_PATHS: tuple[str, ...] = tuple(p for p in ENTITY_PATHS if p != "episode")
 #: the recording's timelines
@@ -148,6 +162,7 @@ _COLORS = {
     "token_mask": (220, 90, 220),
     "layer_mask": (80, 210, 210),
     "flops": (240, 240, 240),
+    "perturbed": (255, 60, 60),
 }
 
 # the td keys each part of a step reads, by the name a buffered row keeps them under
@@ -167,6 +182,7 @@ _KEYS: dict[str, Any] = {
     "is_init": "is_init",
     "done": ("next", "done"),
     "success": ("next", "success"),
+    "perturbed": ("next", "perturbed"),
 }
 # the per-step values a row keeps (flattened), and the keys whose absence is warned about
 _ROW_KEYS = (
@@ -382,7 +398,10 @@ def _method_layout(method: str | None) -> rrb.Container:
     unit = rrb.ScalarAxis(range=(-0.05, 1.05))
     gates = rrb.Vertical(
         rrb.TimeSeriesView(
-            origin=path("gates/layers"), name="layer gates (per layer)", axis_y=unit
+            origin=path("gates/layers"),
+            contents=[path("gates/layers/**"), path("gates/perturbed")],
+            name="layer gates (per layer)",
+            axis_y=unit,
         ),
         rrb.BarChartView(origin=path("gates/layers_bar"), name="layer gates (this step)"),
         row_shares=[3, 2],
@@ -404,7 +423,11 @@ def _method_layout(method: str | None) -> rrb.Container:
     bottom = rrb.Horizontal(
         rrb.TimeSeriesView(origin=path("action"), name="action"),
         rrb.TimeSeriesView(origin=path("prev_action"), name="prev_action"),
-        rrb.TextLogView(origin=path("episode"), name="episodes"),
+        rrb.TextLogView(
+            origin="/" + root.rstrip("/") if root else "/",
+            contents=[path("episode"), path("events/**")],
+            name="episodes and events",
+        ),
     )
     top = rrb.Horizontal(camera, gates, cache, column_shares=[1.2, 1.0, 1.0])
     return rrb.Vertical(top, bottom, row_shares=[3, 1], name=method or "rollout")
@@ -701,9 +724,37 @@ class RerunLogger:
         )
         self.flush()
 
+    def log_event(self, text: str, step: int | None = None) -> None:
+        """Log a perturbation event at ``step`` (default: the last logged step): a text log
+        on ``events/perturbed`` and a point on ``gates/perturbed`` (see :data:`EVENT_PATHS`)."""
+        step = max(self.step - 1, 0) if step is None else int(step)
+        rec = self.recording
+        rec.set_time("step", sequence=step)
+        rec.set_time("episode", sequence=max(self.episode, 0))
+        rec.set_time("episode_step", sequence=max(step - (self.step - self.episode_step), 0))
+        rec.log(
+            self.prefix + "events/perturbed",
+            rr.TextLog(text, level="WARN", color=_COLORS["perturbed"]),
+        )
+        self._style(
+            "gates/perturbed",
+            rr.SeriesPoints(
+                names=["object displaced"],
+                colors=[_COLORS["perturbed"]],
+                markers=["diamond"],
+                marker_sizes=[6.0],
+            ),
+        )
+        rec.log(self.prefix + "gates/perturbed", rr.Scalars(1.0))
+
     # -- steps ---------------------------------------------------------------------------
-    def log_step(self, tensordict: TensorDictBase) -> None:
-        """Log one env step (a tensordict of batch size ``[]`` or ``[1]``)."""
+    def log_step(self, tensordict: TensorDictBase, *, event: str | None = None) -> None:
+        """Log one env step (a tensordict of batch size ``[]`` or ``[1]``).
+
+        A step whose ``("next", "perturbed")`` is True also logs an event (:meth:`log_event`),
+        with the text ``event`` when given (e.g. the displacement, from the env's
+        ``last_perturbation``).
+        """
         if self._closed:
             raise RuntimeError("this RerunLogger is closed")
         if tensordict.batch_size.numel() != 1:
@@ -715,9 +766,9 @@ class RerunLogger:
             name: value.reshape(1, *value.shape[tensordict.ndim :])
             for name, value in _read_arrays(tensordict).items()
         }
-        self._log_row(arrays, 0)
+        self._log_row(arrays, 0, event)
 
-    def _log_row(self, arrays: dict[str, np.ndarray], i: int) -> None:
+    def _log_row(self, arrays: dict[str, np.ndarray], i: int, event: str | None = None) -> None:
         """Buffer step ``i`` of ``arrays`` (time-major numpy arrays, by :data:`_KEYS` name)."""
         if "action" not in arrays:
             raise ValueError("a logged step needs 'action' (the policy's output) in its tensordict")
@@ -757,6 +808,11 @@ class RerunLogger:
             )
         self._last_action = action
         self._rows.append(row)
+        if "perturbed" in arrays and bool(arrays["perturbed"][i].any()):
+            self.log_event(
+                event or f"object displaced at episode step {self.episode_step} (perturbed suite)",
+                self.step,
+            )
         self.step += 1
         self.episode_step += 1
         if "done" in arrays and bool(arrays["done"][i].any()):
