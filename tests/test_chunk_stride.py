@@ -121,3 +121,21 @@ def test_chunk_stride_state_resets_per_env_in_a_parallel_env_with_staggered_rese
     chunk, action = td["action_chunk"], td["action"]
     replayed = reuse[:, 1:]
     assert torch.allclose(action[:, 1:][replayed], chunk[:, :-1, 1].clamp(-1, 1)[replayed])
+
+
+def test_evaluate_runs_chunk_stride_on_the_perturbed_suite_and_times_dense_beside_it(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    import evaluate
+
+    argv = ["--method", "chunk-stride", "--stride", "4", "--tasks", "Lift", "--episodes", "1"]
+    argv += ["--max-steps", "6", "--perturb", "steps=2-2,cm=5-5", "--out-dir", str(tmp_path)]
+    res = evaluate.main(argv)["Lift"]
+    assert res["cache_hit_rate"] == pytest.approx(4 / 6)  # plans on steps 0 and 4
+    assert res["perturbed_episodes"] == 1
+    assert res["reference_latency_ms"] > 0 and res["speedup"] > 1.0
+    assert (tmp_path / "Lift_sighted_chunk-stride_routed_k4_perturbed.json").is_file()
+    with pytest.raises(ValueError, match="accepted"):  # refused before anything runs
+        evaluate.main(["--perturb", "steps=9-2", "--tasks", "Lift", "--out-dir", str(tmp_path)])

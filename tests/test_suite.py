@@ -22,6 +22,7 @@ from ac2vla_rl.eval.suite import (
     paired_difference,
     pareto_front,
     run_settings,
+    run_suite,
     sweep_settings,
     tuning_grids,
 )
@@ -108,8 +109,12 @@ def test_the_main_table_has_every_method_the_issue_names():
         "visual-similarity-cache",
         "static-layer-drop",
         "visual-only",
+        "chunk-stride-4",
+        "chunk-stride-8",
     ]
     rows = {s.name: s for s in main_settings({"fastv-style": {"keep_ratio": 0.2}})}
+    assert rows["chunk-stride-8"].routing == {"method": "chunk-stride", "stride": 8}
+    assert rows["chunk-stride-8"].router == "none"
     assert rows["ac2-no-cache"].routing == {"tau_cache": 1.0}
     assert rows["fastv-style"].routing == {"method": "fastv-style", "keep_ratio": 0.2}
     assert rows["fastv-style"].router == "none" and rows["dense"].dense
@@ -123,10 +128,25 @@ def test_sweeps_turn_one_axis_on_and_the_other_two_off():
     assert all(s.routing["mode"] == "tokens" for _, s in sw["keep_ratio"])
     assert [s.routing["num_layers_skipped"] for _, s in sw["layers_run"]] == [3, 2, 1, 0]
     assert all(s.routing["mode"] == "cache" for _, s in sw["tau_cache"])
+    assert [s.routing["stride"] for _, s in sw["stride"]] == [1, 2, 4, 8, 12]
+    assert all(s.routing["method"] == "chunk-stride" for _, s in sw["stride"])
     with pytest.raises(ValueError, match="outside 1..6"):
         sweep_settings(6, sweeps={"layers_run": [7]})
     with pytest.raises(ValueError, match="unknown sweep axis"):
         sweep_settings(6, sweeps={"depth": [1]})
+
+
+def test_the_methods_option_keeps_named_rows_and_refuses_unknown_ones_or_no_dense(tmp_path):
+    opts = SuiteOptions(out=str(tmp_path), methods=["dense", "chunk-stride-8"], phases=["report"])
+    with pytest.raises(ValueError, match="accepted: dense, ac2"):
+        run_suite(SuiteOptions(out=str(tmp_path), methods=["dense", "ac3"], phases=["report"]))
+    with pytest.raises(ValueError, match="methods must include dense"):
+        run_suite(SuiteOptions(out=str(tmp_path), methods=["ac2"], phases=["report"]))
+    (tmp_path / "tuning.json").write_text('{"chosen": {}, "rule": "-", "candidates": {}}')
+    res = run_suite(opts)  # nothing stored: every table is missing, nothing runs
+    assert "main" in res["missing"] and "perturbed main" in res["missing"]
+    with pytest.raises(ValueError, match="unknown suites"):
+        SuiteOptions(suites=["noisy"])
 
 
 def test_bad_settings_and_options_are_refused_with_what_is_accepted():
@@ -336,6 +356,10 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
         "2",
         "--sweep-taus",
         "0.2",
+        "--sweep-strides",
+        "2",
+        "--perturb",
+        "steps=1-1,cm=5-5",
         "--grid-keeps",
         "0.4",
         "--grid-layers",
@@ -371,7 +395,15 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
     assert res["methods"]["dense"]["speedup"] == pytest.approx(1.0)
     assert res["methods"]["dense"]["flops_share"] == pytest.approx(1.0)
     assert "paired_vs_ac2" in res["methods"]["visual-only"]
-    assert set(res["sweeps"]) == {"keep_ratio", "layers_run", "tau_cache"}
+    assert set(res["sweeps"]) == {"keep_ratio", "layers_run", "tau_cache", "stride"}
+    # the perturbed suite: the same rows, the stride sweep, the disturbance it ran
+    assert list(res["perturbed"]) == list(res["methods"])
+    assert res["perturbed"]["dense"]["flops_share"] == pytest.approx(1.0)
+    assert res["perturbed"]["chunk-stride-4"]["speedup"] is not None
+    assert set(res["perturbed_sweeps"]) == {"stride"}
+    assert res["perturbation"]["Lift"] == {"window": [1, 1], "distance": [0.05, 0.05]}
+    assert res["perturbed"]["dense"]["perturbed_episodes"] == 2
+    assert "perturbed_episodes" not in res["methods"]["dense"]
     assert [(g["keep_ratio"], g["layer_count"]) for g in res["grid"]] == [(0.4, 2), (0.4, 3)]
     assert set(res["tuning"]["chosen"]) == {
         "fastv-style",
@@ -384,6 +416,7 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
         assert (out / name).stat().st_size > 0, name
     table = (out / "table.md").read_text()
     assert "| visual-only |" in table and "Paired difference against `ac2`" in table
+    assert "### Both suites" in table and "### Perturbed suite" in table
     # the report phase rebuilds the same tables from what is stored, running nothing
     (out / "results.json").unlink()
     rebuilt = subprocess.run(
@@ -391,6 +424,7 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
     )
     res2 = json.loads((out / "results.json").read_text())
     assert res2["methods"] == res["methods"] and res2["grid"] == res["grid"]
+    assert res2["perturbed"] == res["perturbed"]
     assert "| visual-only |" in rebuilt.stdout
 
 

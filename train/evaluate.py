@@ -2,6 +2,12 @@
 
     python train/evaluate.py                                   # the shipped teacher, all tasks
     python train/evaluate.py --tasks Lift --episodes 50 --blind  # the blind check (pixels zeroed)
+    python train/evaluate.py --method chunk-stride --stride 8 --tasks Lift --episodes 20
+    python train/evaluate.py --perturb default                 # the perturbed suite
+
+A routed method (any ``--mode`` but dense, any ``--method`` but ac2, or a ``--router``) also
+times the dense teacher on the same observations at every step, interleaved
+(``--time-dense``, on by default), and reports the mean step-time ratio as its speed-up.
 
 Writes one JSON summary per task (success rate, Wilson 95% interval, per-episode results) into
 ``--out-dir`` and prints a table. While a task runs, its finished episodes are logged beside
@@ -21,7 +27,8 @@ import torch
 import ac2vla_rl
 from ac2vla_rl.cli import explicit_options, parse_options, run_cli
 from ac2vla_rl.envs import task_names
-from ac2vla_rl.eval import BlindPolicy, TimedPolicy, evaluate_success
+from ac2vla_rl.envs.perturbation import resolve_perturbation
+from ac2vla_rl.eval import BlindPolicy, PairedTimedPolicy, TimedPolicy, evaluate_success
 from ac2vla_rl.eval.episode_log import file_digest
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
@@ -57,6 +64,20 @@ class EvaluateOptions:
             "each worker build them)"
         },
     )
+    perturb: str = field(
+        default="none",
+        metadata={
+            "help": "the perturbed suite: none, default (each task's disturbance), or "
+            "steps=A-B,cm=LO-HI (the object displaced once, at a step in [A, B], by LO-HI cm)"
+        },
+    )
+    time_dense: bool = field(
+        default=True,
+        metadata={
+            "help": "routed methods: also time the dense teacher on the same observations "
+            "(interleaved) and report the speed-up"
+        },
+    )
     out_dir: str = field(default="runs/eval", metadata={"help": "folder of the JSON summaries"})
     resume: bool = field(
         default=True,
@@ -83,6 +104,8 @@ class EvaluateOptions:
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     opts = parse_options(EvaluateOptions, argv, description=__doc__.splitlines()[0])
+    for task in opts.tasks:  # a bad disturbance is refused before anything loads
+        resolve_perturbation(task, opts.perturb)
     torch.set_num_threads(opts.threads)
     r = opts.routing
     router = resolve_router(opts.router, opts.checkpoint)
@@ -102,11 +125,22 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         base = DenseVLAPolicy.from_checkpoint(
             opts.checkpoint, ensemble=opts.ensemble, compile=opts.compile
         )
-    policy = TimedPolicy(BlindPolicy(base) if opts.blind else base)  # latency_ms per step
+    acting = BlindPolicy(base) if opts.blind else base
+    if routed and opts.time_dense:  # latency_ms and reference_latency_ms per step
+        dense = DenseVLAPolicy.from_checkpoint(opts.checkpoint, seed=0, compile=opts.compile)
+        policy = PairedTimedPolicy(acting, BlindPolicy(dense) if opts.blind else dense)
+    else:
+        policy = TimedPolicy(acting)  # latency_ms per step
     image_size = base.config.image_size
     tag = ("blind" if opts.blind else "sighted") + ("_ensemble" if opts.ensemble else "")
     if routed:
         tag += f"_{r.method}_{r.mode}"
+        if r.method == "chunk-stride":
+            tag += f"_k{r.stride}"
+    env_kwargs = {}
+    if resolve_perturbation(opts.tasks[0], opts.perturb) is not None:
+        env_kwargs["perturb"] = opts.perturb
+        tag += "_perturbed"
     # what the episodes depend on: a log written under another key is another evaluation's
     resume_key = {
         "checkpoint": file_digest(opts.checkpoint),
@@ -115,6 +149,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         "blind": opts.blind,
         "ensemble": opts.ensemble,
         "compile": opts.compile,
+        "perturb": opts.perturb,
     }
     results = {}
     for task in opts.tasks:
@@ -129,6 +164,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             json_path=Path(opts.out_dir) / f"{task}_{tag}.json",
             progress=f"{task} {tag}",
             resume_key=resume_key if opts.resume else None,
+            env_kwargs=env_kwargs,
         )
         results[task] = res
         lo, hi = res["ci95"]
@@ -139,6 +175,12 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
             f"{res.get('flops_per_step', float('nan')) / 1e6:.0f} MFLOP/step, "
             f"cache hits {100 * res.get('cache_hit_rate', 0.0):.0f}%, "
             f"{res.get('latency_ms', float('nan')):.2f} ms/step"
+            + (
+                f" (dense {res['reference_latency_ms']:.2f}, speed-up {res['speedup']:.2f}x)"
+                if "speedup" in res
+                else ""
+            )
+            + (f", {res['perturbed_episodes']} perturbed" if "perturbed_episodes" in res else "")
             + (f", {resumed} episodes resumed" if (resumed := res.get("resumed_episodes")) else ""),
             flush=True,
         )

@@ -209,8 +209,8 @@ def main_settings(
     n_layers: int = 6,
 ) -> list[Setting]:
     """The rows of the main table: dense, ac2, its three ablations, the baselines (with the
-    ``tuned`` knobs; a baseline missing from ``tuned`` gets its first grid candidate) and
-    visual-only."""
+    ``tuned`` knobs; a baseline missing from ``tuned`` gets its first grid candidate),
+    visual-only and chunk-stride at :data:`MAIN_STRIDES`."""
     grids = tuning_grids(n_layers)
     rows = [
         Setting("dense", dense=True),
@@ -222,7 +222,19 @@ def main_settings(
     for method in BASELINES:
         rows.append(baseline_setting(method, tuned.get(method, grids[method][0]), name=method))
     rows.append(Setting("visual-only", router=visual_only_router))
+    rows += [chunk_stride_setting(k) for k in MAIN_STRIDES]
     return rows
+
+
+#: the chunk-stride rows of the main table (``chunk-stride-4``, ``chunk-stride-8``)
+MAIN_STRIDES = (4, 8)
+
+
+def chunk_stride_setting(stride: int, name: str | None = None) -> Setting:
+    """The dense teacher re-planning every ``stride`` steps, its chunk executed open loop in
+    between (``chunk-stride-K``; no router)."""
+    routing = {"method": "chunk-stride", "stride": int(stride)}
+    return Setting(name or f"chunk-stride-{int(stride)}", router="none", routing=routing)
 
 
 def _router_missing(s: Setting) -> bool:
@@ -235,7 +247,12 @@ SWEEPS: dict[str, tuple[float, ...]] = {
     "keep_ratio": (0.2, 0.3, 0.4, 0.6, 0.8),
     "layers_run": (3, 4, 5, 6),
     "tau_cache": (0.0, 0.05, 0.1, 0.2, 0.3, 0.4),
+    "stride": (1, 2, 4, 8, 12),
 }
+#: the sweeps that run on the perturbed suite too
+PERTURBED_SWEEPS = ("stride",)
+#: the suites: the standard tasks, and the same with a seeded mid-episode disturbance
+SUITES = ("standard", "perturbed")
 
 
 def sweep_settings(
@@ -243,7 +260,8 @@ def sweep_settings(
 ) -> dict[str, list[tuple[float, Setting]]]:
     """Axis -> ``(value, setting)``: the ``ac2`` router with one axis on and the other two off
     (``mode`` ``"tokens"``, ``"layers"`` or ``"cache"``). Layers run ``n`` means
-    ``num_layers_skipped = n_layers - n`` on every step."""
+    ``num_layers_skipped = n_layers - n`` on every step. The ``stride`` axis is chunk-stride
+    (no router) re-planning every ``K`` steps."""
     out: dict[str, list[tuple[float, Setting]]] = {}
     for axis, values in sweeps.items():
         rows = []
@@ -256,9 +274,13 @@ def sweep_settings(
                 routing = {"mode": "layers", "num_layers_skipped": n_layers - int(v)}
             elif axis == "tau_cache":
                 routing = {"mode": "cache", "tau_cache": float(v)}
+            elif axis == "stride":
+                rows.append((v, chunk_stride_setting(int(v), name=f"sweep-stride={int(v)}")))
+                continue
             else:
                 raise ValueError(
-                    f"unknown sweep axis {axis!r}; accepted: keep_ratio, layers_run, tau_cache"
+                    f"unknown sweep axis {axis!r}; accepted: keep_ratio, layers_run, tau_cache, "
+                    "stride"
                 )
             rows.append((v, Setting(f"sweep-{axis}={v}", router=router, routing=routing)))
         out[axis] = rows
@@ -309,6 +331,19 @@ def _worker_block(
     policy = _WORKER_POLICIES[key]
     env_options = dict(env_options, image_size=policy.config.image_size)
     return _run_episodes(policy, task, indices, seed, env_options)
+
+
+def perturbation_spec(task: str, perturb: Any) -> dict[str, Any] | None:
+    """The disturbance ``perturb`` gives ``task``, as a plain dict (a stored block's spec holds
+    it, so a block run under other default windows or distances runs again)."""
+    from ac2vla_rl.envs.perturbation import resolve_perturbation
+
+    p = resolve_perturbation(task, perturb)
+    return (
+        None
+        if p is None
+        else {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(p).items()}
+    )
 
 
 def _atomic_json(obj: Any, path: Path) -> None:
@@ -367,10 +402,12 @@ def run_settings(
     max_steps: int | None = None,
     progress: str | None = None,
     stored_only: bool = False,
+    env_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Every setting on episodes ``seed .. seed + episodes - 1`` of every task (module docstring:
     blocks, resuming, order). With ``stored_only``, nothing runs: :class:`NotStored` is raised
-    when a block is not stored.
+    when a block is not stored. ``env_kwargs`` go to every env (``{"perturb": "default"}``: the
+    perturbed suite) and into every block's spec.
 
     Returns:
         setting name -> task -> ``{"seeds", "success": [bool], "lengths": [int], "stats":
@@ -385,7 +422,7 @@ def run_settings(
         raise ValueError(f"setting names must be unique, got {names}")
     teacher = str(teacher)
     specs = {s.name: s.spec(teacher) for s in settings}
-    env_options = {"pixels": True, "max_steps": max_steps}
+    env_options = {"pixels": True, "max_steps": max_steps, **(env_kwargs or {})}
     blocks = [list(range(b, min(b + block, episodes))) for b in range(0, episodes, block)]
     units: dict[tuple[str, str, int], dict[str, Any]] = {}
     todo = []
@@ -401,6 +438,8 @@ def run_settings(
                     "seeds": [seed + i for i in b],
                     **env_options,
                 }
+                if "perturb" in env_options:  # what the spec names for this task, resolved
+                    spec["perturb"] = perturbation_spec(task, env_options["perturb"])
                 old = _read_json(path)
                 if old is not None and old.get("spec") == spec:
                     units[(s.name, task, b[0])] = old
@@ -492,6 +531,8 @@ def _summarise(runs: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
         elif name in ("cache_hit_rate",):
             out[key] = 0.0
     out["steps"] = steps
+    if any("perturbed_steps" in st for st in stats):  # episodes whose object was displaced
+        out["perturbed_episodes"] = sum(st.get("perturbed_steps", 0.0) > 0 for st in stats)
     return out
 
 
@@ -596,6 +637,31 @@ class SuiteOptions:
         default_factory=lambda: list(SWEEPS["tau_cache"]),
         metadata={"help": "tau_cache sweep (cache only)"},
     )
+    sweep_strides: list[int] = field(
+        default_factory=lambda: list(SWEEPS["stride"]),
+        metadata={"help": "chunk-stride sweep: re-plan every K steps (both suites)"},
+    )
+    suites: list[str] = field(
+        default_factory=lambda: list(SUITES),
+        metadata={
+            "help": "suites: standard, perturbed (the object displaced once mid-episode; the "
+            "main table and the stride sweep)"
+        },
+    )
+    methods: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "rows of the main table to run and report, e.g. dense ac2 chunk-stride-8 "
+            "(none: every row)"
+        },
+    )
+    perturb: str = field(
+        default="default",
+        metadata={
+            "help": "the perturbed suite's disturbance: default (each task's), or "
+            "steps=A-B,cm=LO-HI"
+        },
+    )
     grid_keeps: list[float] = field(
         default_factory=lambda: [0.2, 0.3, 0.4, 0.6, 0.8], metadata={"help": "grid keep ratios"}
     )
@@ -646,6 +712,15 @@ class SuiteOptions:
             raise ValueError(f"share_tolerance must be >= 0, got {self.share_tolerance}")
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
+        bad = [x for x in self.suites if x not in SUITES]
+        if bad or not self.suites:
+            raise ValueError(f"unknown suites {bad}; accepted: {', '.join(SUITES)} (at least one)")
+        from ac2vla_rl.envs.perturbation import resolve_perturbation
+
+        if resolve_perturbation("Lift", self.perturb) is None:
+            raise ValueError(
+                f"perturb must describe a disturbance for the perturbed suite, got {self.perturb!r}"
+            )
         from ac2vla_rl.envs import task_names
 
         known = task_names()
@@ -727,6 +802,7 @@ def all_settings(opts: SuiteOptions, tuned: Mapping[str, Mapping[str, Any]]) -> 
                 "keep_ratio": opts.sweep_keeps,
                 "layers_run": opts.sweep_layers,
                 "tau_cache": opts.sweep_taus,
+                "stride": opts.sweep_strides,
             },
         ),
         "grid": grid_settings(n_layers, opts.grid_keeps, opts.grid_layers, router=opts.router),
@@ -961,48 +1037,92 @@ def pareto_front(points: Sequence[tuple[float, float]], higher_x_better: bool = 
     return sorted(front, key=lambda i: points[i][0])
 
 
+def _stride_curve(rows: Sequence[Mapping[str, Any]], key: str) -> list[tuple[float, float, str]]:
+    """(x, success, label) of the chunk-stride sweep's rows that have ``key``."""
+    return [(r[key], r["success"], f"K{r['value']:g}") for r in rows if r.get(key) is not None]
+
+
 def pareto_plot(results: Mapping[str, Any], path: str | os.PathLike) -> Path | None:
-    """Success against speed-up and against FLOPs share over the grid (frontier drawn), with
-    dense and ac2 marked. None when the grid has no results."""
+    """Success against speed-up and against FLOPs share on the standard suite (the Pareto grid
+    with its frontier, the main table's methods, the chunk-stride curve), and against FLOPs
+    share on the perturbed suite (its methods and chunk-stride curve). None when there is
+    nothing to plot."""
     grid = results.get("grid") or []
-    if not grid:
+    pert = results.get("perturbed") or {}
+    if not grid and not results.get("methods") and not pert:
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
-    for ax, key, better, label in (
-        (axes[0], "speedup", True, "speed-up against dense (x)"),
-        (axes[1], "flops_share", False, "FLOPs share of dense"),
-    ):
-        pts = [(g.get(key), g["success"]) for g in grid if g.get(key) is not None]
-        lab = [f"k{g['keep_ratio']:g}/L{g['layer_count']}" for g in grid if g.get(key) is not None]
-        if not pts:
-            ax.set_title(f"no {key} measured")
-            continue
-        ax.scatter([p[0] for p in pts], [100 * p[1] for p in pts], s=18, color="tab:gray")
-        for (x, y), t in zip(pts, lab, strict=True):
-            ax.annotate(t, (x, 100 * y), fontsize=6, xytext=(2, 2), textcoords="offset points")
-        front = pareto_front(pts, better)
-        ax.plot(
-            [pts[i][0] for i in front],
-            [100 * pts[i][1] for i in front],
-            "-o",
-            color="tab:red",
-            ms=4,
-            label="Pareto frontier",
-        )
-        for name, style in (("dense", "ks"), ("ac2", "b*")):
-            m = results["methods"].get(name, {})
-            if m.get(key) is not None:
-                ax.plot(m[key], 100 * m["success"], style, ms=9, label=f"{name} (main table)")
+    panels = [
+        ("speedup", True, "speed-up against dense (x)", "standard"),
+        ("flops_share", False, "FLOPs share of dense", "standard"),
+    ]
+    if pert:
+        panels.append(("flops_share", False, "FLOPs share of dense", "perturbed"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.4 * len(panels), 4.4), dpi=110)
+    marks = {"dense": "ks", "ac2": "b*"}
+    for ax, (key, better, label, suite) in zip(axes, panels, strict=True):
+        methods = results.get("methods", {}) if suite == "standard" else pert
+        sweeps = results.get("sweeps" if suite == "standard" else "perturbed_sweeps") or {}
+        if suite == "standard" and grid:
+            pts = [(g.get(key), g["success"]) for g in grid if g.get(key) is not None]
+            lab = [
+                f"k{g['keep_ratio']:g}/L{g['layer_count']}" for g in grid if g.get(key) is not None
+            ]
+            if pts:
+                ax.scatter([p[0] for p in pts], [100 * p[1] for p in pts], s=14, color="0.6")
+                for (x, y), t in zip(pts, lab, strict=True):
+                    ax.annotate(
+                        t, (x, 100 * y), fontsize=5, xytext=(2, 2), textcoords="offset points"
+                    )
+                front = pareto_front(pts, better)
+                ax.plot(
+                    [pts[i][0] for i in front],
+                    [100 * pts[i][1] for i in front],
+                    "-o",
+                    color="tab:red",
+                    ms=3,
+                    label="ac2 grid: Pareto frontier",
+                )
+        curve = _stride_curve(sweeps.get("stride", []), key)
+        if curve:
+            ax.plot(
+                [c[0] for c in curve],
+                [100 * c[1] for c in curve],
+                "-^",
+                color="tab:green",
+                ms=5,
+                label="chunk-stride (K)",
+            )
+            for x, y, t in curve:
+                ax.annotate(t, (x, 100 * y), fontsize=6, xytext=(2, -8), textcoords="offset points")
+        for name, m in methods.items():
+            if m.get(key) is None or name.startswith("chunk-stride"):
+                continue
+            ax.plot(
+                m[key],
+                100 * m["success"],
+                marks.get(name, "o"),
+                ms=8 if name in marks else 4,
+                label=name if name in marks else None,
+                color=None if name in marks else "tab:purple",
+            )
+            if name not in marks:
+                ax.annotate(
+                    name,
+                    (m[key], 100 * m["success"]),
+                    fontsize=5,
+                    xytext=(2, 2),
+                    textcoords="offset points",
+                )
         ax.set_xlabel(label)
         ax.set_ylabel("success (%)")
+        ax.set_title(f"{suite} suite", fontsize=9)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle("keep ratio x layers run grid (all axes on)", fontsize=9)
+        ax.legend(fontsize=6)
     fig.tight_layout()
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp.png")
@@ -1024,6 +1144,7 @@ _ROW_KEYS = (
     "layers_run",
     "mean_length",
     "closed_loop_latency_ms",
+    "perturbed_episodes",
     "paired_vs_dense",
     "paired_vs_ac2",
 )
@@ -1053,43 +1174,73 @@ def build_results(
     tuning: Mapping[str, Any] | None,
     figure: Mapping[str, Any] | None,
     command: str,
+    *,
+    frontier: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """``results.json``'s content from the phases' results (what is missing is listed under
-    ``"missing"``)."""
-    lat = latency or {}
+    ``"missing"``). ``"methods"`` and ``"sweeps"`` are the standard suite's; ``"perturbed"``
+    holds the perturbed suite's main table in the same per-method shape, and
+    ``"perturbed_sweeps"`` its sweeps. ``frontier``: the latency of the chunk-stride rows,
+    measured beside their own dense run."""
+    lat, front = latency or {}, frontier or {}
+
+    def timing(name: str) -> tuple[Mapping[str, Any] | None, Mapping[str, Any] | None]:
+        if name in front and name != "dense":
+            return front.get(name), front.get("dense")
+        return lat.get(name), lat.get("dense")
+
+    def table(main: Mapping[str, Any]) -> dict[str, Any]:
+        dense, ac2 = main.get("dense"), main.get("ac2")
+        out = {}
+        for name, r in main.items():
+            ref = ac2 if name not in ("dense", "ac2") and ac2 is not None else None
+            out[name] = _row(_method_summary(r, dense, ref), *timing(name))
+        return out
+
+    def sweep_rows(sweep_runs: Mapping[str, Any], dense: Mapping[str, Any]) -> dict[str, list]:
+        return {
+            axis: [
+                {"value": v, **_row(_method_summary(r, dense), *timing(name))}
+                for v, name, r in rows
+            ]
+            for axis, rows in sweep_runs.items()
+        }
+
     missing = []
     methods: dict[str, Any] = {}
     main = runs.get("main")
     if main:
-        dense, ac2 = main.get("dense"), main.get("ac2")
-        for name, r in main.items():
-            ref = ac2 if name not in ("dense", "ac2") else None
-            summ = _method_summary(r, dense, ref)
-            methods[name] = _row(summ, lat.get(name), lat.get("dense"))
+        methods = table(main)
     else:
         missing.append("main")
-    sweeps: dict[str, list] = {}
-    for axis, rows in (runs.get("sweeps") or {}).items():
-        dense = runs["sweep_dense"]
-        sweeps[axis] = [
-            {"value": v, **_row(_method_summary(r, dense), lat.get(name), lat.get("dense"))}
-            for v, name, r in rows
-        ]
+    sweeps = sweep_rows(runs.get("sweeps") or {}, runs.get("sweep_dense"))
     if not sweeps:
         missing.append("sweeps")
+    pert = runs.get("perturbed") or {}
+    perturbed = table(pert["main"]) if pert.get("main") else {}
+    if not perturbed:
+        missing.append("perturbed main")
+    perturbed_sweeps = sweep_rows(pert.get("sweeps") or {}, pert.get("sweep_dense"))
+    if not perturbed_sweeps:
+        missing.append("perturbed sweeps")
     grid = []
     for k, n, name, r in runs.get("grid") or []:
-        row = _row(_method_summary(r, runs["grid_dense"]), lat.get(name), lat.get("dense"))
+        row = _row(_method_summary(r, runs["grid_dense"]), *timing(name))
         grid.append({**row, "keep_ratio": k, "layer_count": n})
     if not grid:
         missing.append("grid")
     if not lat:
         missing.append("latency")
+    if not front:
+        missing.append("chunk-stride latency")
     if figure is None:
         missing.append("figure")
     return {
         "methods": methods,
         "sweeps": sweeps,
+        "perturbed": perturbed,
+        "perturbed_sweeps": perturbed_sweeps,
+        "perturbation": {t: perturbation_spec(t, opts.perturb) for t in opts.tasks},
         "grid": grid,
         "tuning": tuning,
         "figure4": figure,
@@ -1136,39 +1287,95 @@ def _diff(d: Mapping[str, Any] | None) -> str:
     return f"{100 * d['diff']:+.0f} ({100 * lo:+.0f} to {100 * hi:+.0f})"
 
 
+def _methods_lines(title: str, methods: Mapping[str, Any], tasks: Sequence[str]) -> list[str]:
+    """One suite's methods side by side (Table 3's layout)."""
+    lines = [
+        title,
+        "",
+        "| method | " + " | ".join(tasks) + " | all (95% CI) | vs dense, points (95% CI) "
+        "| speed-up | FLOPs share | ms/step mean / p90 | cache hits | tokens kept | layers run |",
+        "|---|" + "---|" * len(tasks) + "---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in methods.items():
+        per = [_pct(m["per_task"][t]["success"]) for t in tasks]
+        lo, hi = m["success_ci"]
+        lines.append(
+            f"| {name} | " + " | ".join(per) + f" | {_pct(m['success'])} ({100 * lo:.0f}-"
+            f"{100 * hi:.0f}%) | {_diff(m.get('paired_vs_dense')) if name != 'dense' else '-'} "
+            f"| {_speedup(m.get('speedup'))} | {_pct(m.get('flops_share'), 1)} | "
+            f"{_num(m.get('latency_ms'), '.2f')} / {_num(m.get('latency_p90_ms'), '.2f')} | "
+            f"{_pct(m.get('cache_hit_rate'))} | {_num(m.get('tokens_kept'), '.1f')} | "
+            f"{_num(m.get('layers_run'), '.2f')} |"
+        )
+    return lines
+
+
+def _sweep_lines(title: str, axis: str, rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """One sweep (Table 5's layout)."""
+    lines = [
+        "",
+        title,
+        "",
+        f"| {axis} | success (95% CI) | vs dense, points | speed-up | FLOPs share | cache hits "
+        "| tokens kept | layers run |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lo, hi = r["success_ci"]
+        lines.append(
+            f"| {r['value']:g} | {_pct(r['success'])} ({100 * lo:.0f}-{100 * hi:.0f}%) | "
+            f"{_diff(r.get('paired_vs_dense'))} | {_speedup(r.get('speedup'))} | "
+            f"{_pct(r.get('flops_share'), 1)} | {_pct(r.get('cache_hit_rate'))} | "
+            f"{_num(r.get('tokens_kept'), '.1f')} | {_num(r.get('layers_run'), '.2f')} |"
+        )
+    return lines
+
+
+def both_suites_lines(results: Mapping[str, Any]) -> list[str]:
+    """The methods on both suites side by side: success standard / perturbed (each against
+    dense on the same episodes), FLOPs share and speed-up (standard suite's)."""
+    methods, pert = results.get("methods", {}), results.get("perturbed", {})
+    if not methods or not pert:
+        return []
+    lines = [
+        "| method | success standard / perturbed | vs dense, points: standard / perturbed "
+        "| FLOPs share | speed-up |",
+        "|---|---|---|---|---|",
+    ]
+    for name, m in methods.items():
+        p = pert.get(name)
+        ps = _pct(p["success"]) if p else "-"
+        pd = _diff(p.get("paired_vs_dense")) if p and name != "dense" else "-"
+        sd = _diff(m.get("paired_vs_dense")) if name != "dense" else "-"
+        lines.append(
+            f"| {name} | {_pct(m['success'])} / {ps} | {sd} / {pd} | "
+            f"{_pct(m.get('flops_share'), 1)} | {_speedup(m.get('speedup'))} |"
+        )
+    return lines
+
+
 def results_markdown(results: Mapping[str, Any]) -> str:
-    """The tables in the paper's layout: methods (Table 3), ablations (Table 4), sweeps
-    (Table 5), the Pareto grid, and the tuning of the baselines."""
+    """The tables in the paper's layout: both suites side by side, methods (Table 3) on each
+    suite, ablations (Table 4), sweeps (Table 5), the Pareto grid, and the tuning of the
+    baselines."""
     methods = results.get("methods", {})
     tasks = results.get("episodes", {}).get("tasks", [])
     lines = []
     ep = results.get("episodes", {})
     if methods:
         main = ep.get("main", [0, -1])
-        lines += [
+        lines += _methods_lines(
             f"### Methods side by side (seeds {main[0]}-{main[1]}, "
             f"{main[1] - main[0] + 1} episodes per task)",
-            "",
-            "| method | " + " | ".join(tasks) + " | all (95% CI) | vs dense, points (95% CI) "
-            "| speed-up | FLOPs share | ms/step mean / p90 | cache hits | tokens kept | layers run |",
-            "|---|" + "---|" * len(tasks) + "---|---|---|---|---|---|---|---|",
-        ]
-        for name, m in methods.items():
-            per = [_pct(m["per_task"][t]["success"]) for t in tasks]
-            lo, hi = m["success_ci"]
-            lines.append(
-                f"| {name} | " + " | ".join(per) + f" | {_pct(m['success'])} ({100 * lo:.0f}-"
-                f"{100 * hi:.0f}%) | {_diff(m.get('paired_vs_dense')) if name != 'dense' else '-'} "
-                f"| {_speedup(m.get('speedup'))} | {_pct(m.get('flops_share'), 1)} | "
-                f"{_num(m.get('latency_ms'), '.2f')} / {_num(m.get('latency_p90_ms'), '.2f')} | "
-                f"{_pct(m.get('cache_hit_rate'))} | {_num(m.get('tokens_kept'), '.1f')} | "
-                f"{_num(m.get('layers_run'), '.2f')} |"
-            )
+            methods,
+            tasks,
+        )
         lines += [
             "",
             "Tokens kept and layers run are means per step, a cache hit counting 0 of each (it "
             "runs no backbone); the FLOPs share is the counted FLOPs per step over dense's on the "
-            "same episodes.",
+            "same episodes. `chunk-stride-K`: the dense teacher re-plans every K steps and its "
+            "chunk runs open loop in between (a step that does not plan counts as a cache hit).",
         ]
         tuned = (results.get("tuning") or {}).get("chosen") or {}
         if tuned:
@@ -1192,24 +1399,40 @@ def results_markdown(results: Mapping[str, Any]) -> str:
                 + "; ".join(f"`{n}` {_diff(d)}" for n, d in vs)
                 + ".",
             ]
+    pert = results.get("perturbed") or {}
+    if pert:
+        main = ep.get("main", [0, -1])
+        both = both_suites_lines(results)
+        if both:
+            lines += ["", "### Both suites (seeds " + f"{main[0]}-{main[1]})", "", *both]
+        lines += [""] + _methods_lines(
+            f"### Perturbed suite (seeds {main[0]}-{main[1]}, the same initial scenes; "
+            "the task object displaced once per episode)",
+            pert,
+            tasks,
+        )
+        disturb = results.get("perturbation") or {}
+        if disturb:
+            lines += [
+                "",
+                "Disturbances: "
+                + "; ".join(
+                    f"{t} steps {d['window'][0]}-{d['window'][1]}, "
+                    f"{100 * d['distance'][0]:g}-{100 * d['distance'][1]:g} cm"
+                    for t, d in disturb.items()
+                    if d
+                )
+                + ".",
+            ]
     for axis, rows in (results.get("sweeps") or {}).items():
-        s = ep.get("sweeps", [0, -1])
-        lines += [
-            "",
-            f"### Sweep of {axis} (the other two axes off; seeds {s[0]}-{s[1]})",
-            "",
-            f"| {axis} | success (95% CI) | vs dense, points | speed-up | FLOPs share | cache hits "
-            "| tokens kept | layers run |",
-            "|---|---|---|---|---|---|---|---|",
-        ]
-        for r in rows:
-            lo, hi = r["success_ci"]
-            lines.append(
-                f"| {r['value']:g} | {_pct(r['success'])} ({100 * lo:.0f}-{100 * hi:.0f}%) | "
-                f"{_diff(r.get('paired_vs_dense'))} | {_speedup(r.get('speedup'))} | "
-                f"{_pct(r.get('flops_share'), 1)} | {_pct(r.get('cache_hit_rate'))} | "
-                f"{_num(r.get('tokens_kept'), '.1f')} | {_num(r.get('layers_run'), '.2f')} |"
-            )
+        sw = ep.get("sweeps", [0, -1])
+        what = "chunk-stride, no router" if axis == "stride" else "the other two axes off"
+        lines += _sweep_lines(f"### Sweep of {axis} ({what}; seeds {sw[0]}-{sw[1]})", axis, rows)
+    for axis, rows in (results.get("perturbed_sweeps") or {}).items():
+        sw = ep.get("sweeps", [0, -1])
+        lines += _sweep_lines(
+            f"### Sweep of {axis} on the perturbed suite (seeds {sw[0]}-{sw[1]})", axis, rows
+        )
     grid = results.get("grid") or []
     if grid:
         g = ep.get("grid", [0, -1])
@@ -1254,10 +1477,16 @@ class NotStored(Exception):
 
 
 def _phase_runs(
-    phase: str, settings: Sequence[Setting], episodes: int, opts: SuiteOptions
+    phase: str,
+    settings: Sequence[Setting],
+    episodes: int,
+    opts: SuiteOptions,
+    suite: str = "standard",
 ) -> dict[str, Any] | None:
-    """A table phase's runs: run (and stored) when the phase is asked for, else what is stored
-    (None when incomplete)."""
+    """A table phase's runs on a suite: run (and stored) when the phase and the suite are asked
+    for, else what is stored (None when incomplete). The perturbed suite's blocks are stored
+    under ``out/perturbed/<phase>``."""
+    perturbed = suite == "perturbed"
     try:
         return run_settings(
             settings,
@@ -1265,12 +1494,13 @@ def _phase_runs(
             episodes,
             opts.seed,
             teacher=opts.teacher_path,
-            out=Path(opts.out) / phase,
+            out=Path(opts.out) / "perturbed" / phase if perturbed else Path(opts.out) / phase,
             block=opts.block,
             workers=opts.workers,
             max_steps=opts.max_steps,
-            progress=phase if opts.progress else None,
-            stored_only=phase not in opts.phases,
+            progress=(f"{phase} ({suite})" if perturbed else phase) if opts.progress else None,
+            stored_only=phase not in opts.phases or suite not in opts.suites,
+            env_kwargs={"perturb": opts.perturb} if perturbed else None,
         )
     except NotStored:
         return None
@@ -1290,6 +1520,15 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
             "the 'tune' phase first (it is in the default --phases)"
         )
     settings = all_settings(opts, tuning["chosen"] if tuning else {})
+    if opts.methods:
+        known = [s.name for s in settings["main"]]
+        bad = [m for m in opts.methods if m not in known]
+        if bad or "dense" not in opts.methods:
+            raise ValueError(
+                f"methods must include dense (the reference of every row) and name rows of the "
+                f"main table; got {opts.methods}, accepted: {', '.join(known)}"
+            )
+        settings["main"] = [s for s in settings["main"] if s.name in opts.methods]
     absent = [s.name for s in settings["main"] if _router_missing(s)]
     if absent:
         warnings.warn(
@@ -1312,34 +1551,65 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
             axis: [(v, s.name, sweeps[s.name]) for v, s in rows]
             for axis, rows in settings["sweeps"].items()
         }
+    # the perturbed suite: the main table and the sweeps of PERTURBED_SWEEPS
+    perturbed = {}
+    p_main = (
+        _phase_runs("main", settings["main"], opts.episodes, opts, "perturbed") if tuning else None
+    )
+    if p_main is not None:
+        perturbed["main"] = p_main
+    p_rows = {a: rows for a, rows in settings["sweeps"].items() if a in PERTURBED_SWEEPS}
+    p_flat = [dense] + [s for rows in p_rows.values() for _, s in rows]
+    p_sweeps = _phase_runs("sweeps", p_flat, opts.sweep_episodes, opts, "perturbed")
+    if p_sweeps is not None:
+        perturbed["sweep_dense"] = p_sweeps["dense"]
+        perturbed["sweeps"] = {
+            axis: [(v, s.name, p_sweeps[s.name]) for v, s in rows] for axis, rows in p_rows.items()
+        }
+    runs["perturbed"] = perturbed
     grid = _phase_runs(
         "grid", [dense] + [s for _, _, s in settings["grid"]], opts.grid_episodes, opts
     )
     if grid is not None:
         runs["grid_dense"] = grid["dense"]
         runs["grid"] = [(k, n, s.name, grid[s.name]) for k, n, s in settings["grid"]]
-    lat_settings = list(settings["main"])
-    lat_settings += [s for rows in settings["sweeps"].values() for _, s in rows]
+    # latency: the router methods and baselines in one interleaved group (as stored), the
+    # chunk-stride rows with dense in a second one (out/frontier), each speed-up against the
+    # dense of its own group
+    stride_names = {s.name for s in settings["main"] if s.routing.get("method") == "chunk-stride"}
+    stride_names |= {s.name for _, s in settings["sweeps"].get("stride", [])}
+    lat_settings = [s for s in settings["main"] if s.name not in stride_names]
+    lat_settings += [s for a, rows in settings["sweeps"].items() if a != "stride" for _, s in rows]
     lat_settings += [s for _, _, s in settings["grid"]]
-    try:
-        latency = measure_latency(
-            lat_settings,
-            opts.tasks,
-            teacher=teacher,
-            rounds=opts.latency_rounds,
-            steps=opts.latency_steps,
-            seed=opts.seed,
-            threads=opts.latency_threads,
-            compile=opts.latency_compile,
-            out=out,
-            progress=opts.progress,
-            stored_only="latency" not in opts.phases,
-        )
-    except NotStored:
-        latency = None
+    frontier_settings = [dense] + [s for s in settings["main"] if s.name in stride_names]
+    frontier_settings += [s for _, s in settings["sweeps"].get("stride", [])]
+    latency = frontier = None
+    for group, where in ((lat_settings, out), (frontier_settings, out / "frontier")):
+        try:
+            measured = measure_latency(
+                group,
+                opts.tasks,
+                teacher=teacher,
+                rounds=opts.latency_rounds,
+                steps=opts.latency_steps,
+                seed=opts.seed,
+                threads=opts.latency_threads,
+                compile=opts.latency_compile,
+                out=where,
+                progress=opts.progress,
+                stored_only="latency" not in opts.phases,
+            )
+        except NotStored:
+            measured = None
+        if group is lat_settings:
+            latency = measured
+        else:
+            frontier = measured
     figure = _read_json(out / "figure4.json")
     if "figure" in opts.phases:
-        ac2 = next(s for s in settings["main"] if s.name == "ac2")
+        ac2 = next((s for s in settings["main"] if s.name == "ac2"), None)
+        if ac2 is None:
+            raise ValueError("the figure phase records an ac2 episode: add ac2 to --methods")
         figure = figure4(
             ac2,
             opts.figure_task,
@@ -1351,7 +1621,7 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
         )
         figure.update(seed=opts.seed, task=opts.figure_task, setting="ac2")
         _atomic_json(figure, out / "figure4.json")
-    results = build_results(opts, runs, latency, tuning, figure, command)
+    results = build_results(opts, runs, latency, tuning, figure, command, frontier=frontier)
     results["missing"] += [f"{n} (router file missing)" for n in absent]
     _atomic_json(results, out / "results.json")
     (out / "table.md").write_text(results_markdown(results))

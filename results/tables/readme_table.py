@@ -23,6 +23,9 @@ body = "\n".join(
         section.replace("### Methods side by side", "#### Methods side by side").strip(),
     ]
 )
+both = table.split("\n### Both suites", 1)
+if len(both) == 2:  # the standard and the perturbed suite side by side
+    body += "\n\n#### Both suites" + both[1].split("\n### ", 1)[0].rstrip()
 readme = Path("README.md")
 text = readme.read_text()
 new = re.sub(
