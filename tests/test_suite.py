@@ -149,6 +149,30 @@ def test_the_methods_option_keeps_named_rows_and_refuses_unknown_ones_or_no_dens
         SuiteOptions(suites=["noisy"])
 
 
+def test_the_readme_table_shows_both_suites_between_the_markers_and_nothing_else(tmp_path):
+    row = {"success": 0.8, "success_ci": [0.7, 0.9], "flops_share": 0.125, "speedup": 5.0}
+    dense = {**row, "flops_share": 1.0, "speedup": 1.0}
+    pert = {**row, "success": 0.4, "paired_vs_dense": {"diff": 0.1, "ci95": [0.0, 0.2]}}
+    results = {
+        "methods": {"dense": dense, "chunk-stride-8": row},
+        "perturbed": {"dense": {**dense, "success": 0.3}, "chunk-stride-8": pert},
+        "episodes": {"main": [10000, 10049], "tasks": ["Lift"]},
+        "machine": {"cpu": "cpu", "cores": 2, "torch": "2"},
+        "command": "python train/tables.py",
+        "missing": [],
+    }
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n<!-- tables:begin -->\nold\n<!-- tables:end -->\ntail\n")
+    suite.write_readme_table(readme, results)
+    text = readme.read_text()
+    assert text.startswith("# x\n<!-- tables:begin -->\nMade by `python train/tables.py`")
+    assert "| chunk-stride-8 | 80% / 40% | - / +10 (+0 to +20) | 12.5% | 5.00x |" in text
+    assert "old" not in text and text.endswith("<!-- tables:end -->\ntail\n")
+    readme.write_text("no markers")
+    with pytest.raises(ValueError, match="has no <!-- tables:begin -->"):
+        suite.write_readme_table(readme, results)
+
+
 def test_bad_settings_and_options_are_refused_with_what_is_accepted():
     with pytest.raises(ValueError, match="unknown routing options \\['keep'\\]; accepted"):
         Setting("x", routing={"keep": 0.4})

@@ -87,12 +87,14 @@ __all__ = [
     "paired_difference",
     "pareto_front",
     "pareto_plot",
+    "readme_table",
     "results_markdown",
     "run_settings",
     "run_suite",
     "sweep_settings",
     "tune_baselines",
     "tuning_grids",
+    "write_readme_table",
 ]
 
 #: the phases of :func:`run_suite`, in order
@@ -687,6 +689,13 @@ class SuiteOptions:
         default_factory=lambda: list(PHASES), metadata={"help": f"phases to run: {PHASES}"}
     )
     progress: bool = field(default=True, metadata={"help": "progress bars"})
+    readme: str = field(
+        default="",
+        metadata={
+            "help": "also write the headline table into this README, between its "
+            "'<!-- tables:begin -->' and '<!-- tables:end -->' markers (empty: no README)"
+        },
+    )
 
     def __post_init__(self) -> None:
         bad = [p for p in self.phases if p not in PHASES]
@@ -1471,6 +1480,51 @@ def results_markdown(results: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the README markers :func:`write_readme_table` writes between
+README_MARKERS = ("<!-- tables:begin -->", "<!-- tables:end -->")
+
+
+def readme_table(results: Mapping[str, Any]) -> str:
+    """The README's headline table, from ``results``: every method on both suites side by side
+    (:func:`both_suites_lines`; the standard suite alone while the perturbed one is not
+    stored), with the protocol and the machine in one line each."""
+    ep, m = results.get("episodes", {}), results.get("machine", {})
+    first, last = ep.get("main", [0, -1])
+    lines = [
+        f"Made by `{results.get('command', '')}` from the stored blocks: seeds {first}-{last}, "
+        f"{last - first + 1} episodes per task and method on {', '.join(ep.get('tasks', []))}, "
+        "the perturbed suite on the same seeds and initial scenes with the task object "
+        "displaced once mid-episode; success against dense is paired per episode (95% CI); "
+        "speed-up is the ratio of mean policy step times, interleaved in one process "
+        f"(`results/tables/results.json`). Machine: {m.get('cpu', '?')}, {m.get('cores')} "
+        f"cores, torch {m.get('torch')}.",
+        "",
+    ]
+    both = both_suites_lines(results)
+    if both:
+        lines += both
+    elif results.get("methods"):
+        lines += _methods_lines("", results["methods"], ep.get("tasks", []))[2:]
+    if results.get("missing"):
+        lines += ["", "Not yet measured: " + ", ".join(results["missing"]) + "."]
+    return "\n".join(lines)
+
+
+def write_readme_table(path: str | os.PathLike, results: Mapping[str, Any]) -> None:
+    """Replace what lies between the :data:`README_MARKERS` of the file ``path`` with
+    :func:`readme_table` (atomically). ValueError when the markers are missing."""
+    path = Path(path)
+    text = path.read_text()
+    begin, end = README_MARKERS
+    i, j = text.find(begin), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"{str(path)!r} has no {begin} ... {end} section to write the table into")
+    new = text[: i + len(begin)] + "\n" + readme_table(results) + "\n" + text[j:]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(new)
+    os.replace(tmp, path)
+
+
 # -- the whole suite ---------------------------------------------------------------------------
 class NotStored(Exception):
     """Raised by ``stored_only`` calls when a result is not stored yet."""
@@ -1626,4 +1680,6 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
     _atomic_json(results, out / "results.json")
     (out / "table.md").write_text(results_markdown(results))
     pareto_plot(results, out / "pareto.png")
+    if opts.readme:
+        write_readme_table(opts.readme, results)
     return results
