@@ -39,7 +39,7 @@ from ac2vla_rl.eval.suite import (  # noqa: E402
     run_settings,
 )
 
-__all__ = ["candidates", "choose", "main"]
+__all__ = ["calibration_markdown", "candidates", "choose", "main"]
 
 
 def candidates(first_grasp: float) -> list[str]:
@@ -60,6 +60,29 @@ def choose(rows: list[dict], min_expert: float = 0.9) -> str | None:
     if not ok:
         return None
     return max(ok, key=lambda ir: (ir[1]["dense"] - ir[1]["chunk_stride_8"], ir[0]))[1]["spec"]
+
+
+def calibration_markdown(out: dict) -> str:
+    """The calibration as a Markdown table (written beside the JSON)."""
+    first, last = out["seeds"]
+    lines = [
+        f"Selection seeds {first}-{last}, expert noise {out['expert_noise']:g}. Rule: "
+        f"{out['rule']}.",
+        "",
+        "| task | disturbance | expert | dense | chunk-stride-8 | dense - cs8, points (95% CI) "
+        "| chosen |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task, t in out["tasks"].items():
+        for r in t["candidates"]:
+            d = r["dense_minus_cs8"]
+            lo, hi = d["ci95"]
+            lines.append(
+                f"| {task} | `{r['spec']}` | {r['expert']:.0%} | {r['dense']:.0%} | "
+                f"{r['chunk_stride_8']:.0%} | {100 * d['diff']:+.0f} ({100 * lo:+.0f} to "
+                f"{100 * hi:+.0f}) | {'yes' if r['spec'] == t['chosen'] else ''} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -123,6 +146,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{task}: chosen {out['tasks'][task]['chosen']}", flush=True)
         out["wall_s"] = time.perf_counter() - start
         _atomic_json(out, Path(args.json))
+        md = Path(args.json).with_suffix(".md")
+        md.with_name(f".{md.name}.tmp").write_text(calibration_markdown(out))
+        md.with_name(f".{md.name}.tmp").replace(md)
     print(json.dumps({t: v["chosen"] for t, v in out["tasks"].items()}))
     return out
 
