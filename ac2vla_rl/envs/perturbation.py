@@ -181,15 +181,17 @@ def _check_distance(distance: Any) -> tuple[float, float]:
     return lo_f, hi_f
 
 
-#: Each task's default disturbance (easy to change: the other settings derive from it). The
-#: windows end before the scripted experts usually start closing their fingers (Lift, Stack,
-#: PickPlaceCan) or grasp the handle (Door); measured with
-#: ``python benchmarks/expert_success.py --perturb default``.
+#: Each task's default disturbance (easy to change: the other settings derive from it), chosen
+#: on the selection seeds 40000-40009 by ``benchmarks/perturb_calibration.py``
+#: (``results/perturbation/calibration.json``): among windows placed before and around the
+#: scripted expert's first grasp and distances of 4-6 and 6-8 cm, the one where the experts
+#: keep >= 90% and the dense teacher minus chunk-stride-8 is largest (ties: the later window,
+#: then the larger distance).
 DEFAULT_PERTURBATIONS: dict[str, Perturbation] = {
-    "Lift": Perturbation(window=(8, 22), distance=(0.04, 0.08)),
-    "Stack": Perturbation(window=(8, 20), distance=(0.04, 0.08)),
-    "PickPlaceCan": Perturbation(window=(8, 22), distance=(0.04, 0.08)),
-    "Door": Perturbation(window=(10, 35), distance=(0.04, 0.08)),
+    "Lift": Perturbation(window=(7, 18), distance=(0.04, 0.06)),
+    "Stack": Perturbation(window=(18, 29), distance=(0.06, 0.08)),
+    "PickPlaceCan": Perturbation(window=(27, 43), distance=(0.06, 0.08)),
+    "Door": Perturbation(window=(11, 27), distance=(0.04, 0.06)),
 }
 
 #: what :func:`resolve_perturbation` accepts (help text of the ``--perturb`` flags)
@@ -258,9 +260,9 @@ def resolve_perturbation(
     Examples:
         >>> from ac2vla_rl.envs.perturbation import resolve_perturbation
         >>> resolve_perturbation("Stack", "cm=5")
-        Perturbation(window=(8, 20), distance=(0.05, 0.05))
+        Perturbation(window=(18, 29), distance=(0.05, 0.05))
         >>> resolve_perturbation("Stack", {"window": (10, 12)})
-        Perturbation(window=(10, 12), distance=(0.04, 0.08))
+        Perturbation(window=(10, 12), distance=(0.06, 0.08))
     """
     name = get_task(task).name
     if spec is None or isinstance(spec, Perturbation):
