@@ -111,9 +111,9 @@ def stochastic_depth_mask(
     Examples:
         >>> import torch
         >>> from ac2vla_rl.models.vla import stochastic_depth_mask
-        >>> m = stochastic_depth_mask(4000, 3, 0.5, torch.Generator().manual_seed(0))
+        >>> m = stochastic_depth_mask(4000, 3, 0.4, torch.Generator().manual_seed(0))
         >>> [round(1 - float(x), 1) for x in m.float().mean(0)]  # skip rate per block
-        [0.0, 0.2, 0.5]
+        [0.0, 0.2, 0.4]
     """
     check_layer_drop(layer_drop)
     depth = torch.arange(n_layers, dtype=torch.float32) / max(n_layers - 1, 1)
