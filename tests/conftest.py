@@ -10,13 +10,15 @@ import pytest
 import torch
 
 #: the modules that take longest, longest first (a serial run from cold compile caches on the
-#: 2-core CI machine: about 270, 170, 150, 100, 100 and 75 s; the rest take under 45 s each)
+#: 2-core CI machine: about 270, 170 (test_suite, before the perturbed suite joined it), 150,
+#: 100, 100, 90 (test_perturbation) and 75 s; the rest take under 45 s each)
 LONGEST_FIRST = (
     "test_kill9_and_determinism",
     "test_suite",
     "test_demos",
     "test_compiled",
     "test_distill",
+    "test_perturbation",
     "test_envs",
 )
 
