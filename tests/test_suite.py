@@ -225,6 +225,20 @@ def test_stored_blocks_are_reused_and_a_changed_setting_runs_again(teacher, tmp_
         run_settings(_settings(), ["Lift"], 3, 0, stored_only=True, **kw)
 
 
+def test_a_report_keeps_the_rows_that_are_stored_and_names_the_others(teacher, tmp_path):
+    (tmp_path / "tuning.json").write_text('{"chosen": {}, "rule": "-", "candidates": {}}')
+    kw = dict(teacher=str(teacher), out=str(tmp_path), tasks=["Lift"], episodes=1, block=1)
+    kw.update(max_steps=2, workers=1, progress=False, suites=["perturbed"])
+    kw.update(perturb="steps=1-1,cm=5-5", perturbed_episodes=1, sweep_layers=[2], grid_layers=[2])
+    run_suite(SuiteOptions(**kw, phases=["main"], methods=["dense", "chunk-stride-4"]))
+    res = run_suite(
+        SuiteOptions(**kw, phases=["report"], methods=["dense", "chunk-stride-4", "chunk-stride-8"])
+    )
+    assert list(res["perturbed"]) == ["dense", "chunk-stride-4"]
+    assert "perturbed main: chunk-stride-8" in res["missing"]
+    assert res["episodes"]["perturbed"] == [10_000, 10_000]
+
+
 def test_a_crashed_run_keeps_its_finished_blocks_and_resumes_to_the_same_result(
     teacher, tmp_path, monkeypatch
 ):

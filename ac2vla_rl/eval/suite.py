@@ -650,6 +650,10 @@ class SuiteOptions:
             "main table and the stride sweep)"
         },
     )
+    perturbed_episodes: int | None = field(
+        default=None,
+        metadata={"help": "perturbed suite's main table: episodes per task (none: --episodes)"},
+    )
     methods: list[str] = field(
         default_factory=list,
         metadata={
@@ -1255,6 +1259,7 @@ def build_results(
         "figure4": figure,
         "episodes": {
             "main": [opts.seed, opts.seed + opts.episodes - 1],
+            "perturbed": [opts.seed, opts.seed + (opts.perturbed_episodes or opts.episodes) - 1],
             "sweeps": [opts.seed, opts.seed + opts.sweep_episodes - 1],
             "grid": [opts.seed, opts.seed + opts.grid_episodes - 1],
             "selection": [opts.selection_seed, opts.selection_seed + opts.tune_episodes - 1],
@@ -1410,10 +1415,17 @@ def results_markdown(results: Mapping[str, Any]) -> str:
             ]
     pert = results.get("perturbed") or {}
     if pert:
-        main = ep.get("main", [0, -1])
+        main = ep.get("perturbed", ep.get("main", [0, -1]))
+        std = ep.get("main", [0, -1])
         both = both_suites_lines(results)
         if both:
-            lines += ["", "### Both suites (seeds " + f"{main[0]}-{main[1]})", "", *both]
+            lines += [
+                "",
+                f"### Both suites (standard: seeds {std[0]}-{std[1]}; perturbed: seeds "
+                f"{main[0]}-{main[1]})",
+                "",
+                *both,
+            ]
         lines += [""] + _methods_lines(
             f"### Perturbed suite (seeds {main[0]}-{main[1]}, the same initial scenes; "
             "the task object displaced once per episode)",
@@ -1490,11 +1502,13 @@ def readme_table(results: Mapping[str, Any]) -> str:
     stored), with the protocol and the machine in one line each."""
     ep, m = results.get("episodes", {}), results.get("machine", {})
     first, last = ep.get("main", [0, -1])
+    p_first, p_last = ep.get("perturbed", [first, last])
     lines = [
         f"Made by `{results.get('command', '')}` from the stored blocks: seeds {first}-{last}, "
-        f"{last - first + 1} episodes per task and method on {', '.join(ep.get('tasks', []))}, "
-        "the perturbed suite on the same seeds and initial scenes with the task object "
-        "displaced once mid-episode; success against dense is paired per episode (95% CI); "
+        f"{last - first + 1} episodes per task and method on {', '.join(ep.get('tasks', []))}; "
+        f"the perturbed suite on seeds {p_first}-{p_last} ({p_last - p_first + 1} per task), "
+        "the same initial scenes with the task object displaced once mid-episode; success "
+        "against dense is paired per episode (95% CI); "
         "speed-up is the ratio of mean policy step times, interleaved in one process "
         f"(`results/tables/results.json`). Machine: {m.get('cpu', '?')}, {m.get('cores')} "
         f"cores, torch {m.get('torch')}.",
@@ -1536,14 +1550,19 @@ def _phase_runs(
     episodes: int,
     opts: SuiteOptions,
     suite: str = "standard",
+    missing: list[str] | None = None,
 ) -> dict[str, Any] | None:
     """A table phase's runs on a suite: run (and stored) when the phase and the suite are asked
-    for, else what is stored (None when incomplete). The perturbed suite's blocks are stored
-    under ``out/perturbed/<phase>``."""
+    for, else what is stored. A phase that is only read and not completely stored keeps the
+    settings whose blocks are all stored (the others' names are appended to ``missing``);
+    None when ``dense`` is not stored. The perturbed suite's blocks are stored under
+    ``out/perturbed/<phase>``."""
     perturbed = suite == "perturbed"
-    try:
+    stored_only = phase not in opts.phases or suite not in opts.suites
+
+    def run(rows: Sequence[Setting]) -> dict[str, Any]:
         return run_settings(
-            settings,
+            rows,
             opts.tasks,
             episodes,
             opts.seed,
@@ -1553,11 +1572,22 @@ def _phase_runs(
             workers=opts.workers,
             max_steps=opts.max_steps,
             progress=(f"{phase} ({suite})" if perturbed else phase) if opts.progress else None,
-            stored_only=phase not in opts.phases or suite not in opts.suites,
+            stored_only=stored_only,
             env_kwargs={"perturb": opts.perturb} if perturbed else None,
         )
+
+    try:
+        return run(settings)
     except NotStored:
-        return None
+        pass
+    found: dict[str, Any] = {}
+    for s in settings:  # what is stored, setting by setting
+        try:
+            found.update(run([s]))
+        except NotStored:
+            if missing is not None:
+                missing.append(s.name)
+    return found if "dense" in found else None
 
 
 def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
@@ -1594,39 +1624,46 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
         settings["main"] = [s for s in settings["main"] if not _router_missing(s)]
     dense = Setting("dense", dense=True)
     runs: dict[str, Any] = {}
-    main = _phase_runs("main", settings["main"], opts.episodes, opts) if tuning else None
+    gaps: dict[str, list[str]] = {}  # rows of a phase that is read, not run, and not all stored
+
+    def phase_runs(phase, rows, episodes, suite="standard"):
+        gap = gaps.setdefault(phase if suite == "standard" else f"perturbed {phase}", [])
+        return _phase_runs(phase, rows, episodes, opts, suite, gap)
+
+    def sweep_rows(found, axes):
+        return {
+            axis: [(v, s.name, found[s.name]) for v, s in rows if s.name in found]
+            for axis, rows in axes.items()
+            if any(s.name in found for _, s in rows)
+        }
+
+    main = phase_runs("main", settings["main"], opts.episodes) if tuning else None
     if main is not None:
         runs["main"] = main
     flat = [dense] + [s for rows in settings["sweeps"].values() for _, s in rows]
-    sweeps = _phase_runs("sweeps", flat, opts.sweep_episodes, opts)
+    sweeps = phase_runs("sweeps", flat, opts.sweep_episodes)
     if sweeps is not None:
         runs["sweep_dense"] = sweeps["dense"]
-        runs["sweeps"] = {
-            axis: [(v, s.name, sweeps[s.name]) for v, s in rows]
-            for axis, rows in settings["sweeps"].items()
-        }
+        runs["sweeps"] = sweep_rows(sweeps, settings["sweeps"])
     # the perturbed suite: the main table and the sweeps of PERTURBED_SWEEPS
     perturbed = {}
-    p_main = (
-        _phase_runs("main", settings["main"], opts.episodes, opts, "perturbed") if tuning else None
-    )
+    p_episodes = opts.perturbed_episodes or opts.episodes
+    p_main = phase_runs("main", settings["main"], p_episodes, "perturbed") if tuning else None
     if p_main is not None:
         perturbed["main"] = p_main
     p_rows = {a: rows for a, rows in settings["sweeps"].items() if a in PERTURBED_SWEEPS}
     p_flat = [dense] + [s for rows in p_rows.values() for _, s in rows]
-    p_sweeps = _phase_runs("sweeps", p_flat, opts.sweep_episodes, opts, "perturbed")
+    p_sweeps = phase_runs("sweeps", p_flat, opts.sweep_episodes, "perturbed")
     if p_sweeps is not None:
         perturbed["sweep_dense"] = p_sweeps["dense"]
-        perturbed["sweeps"] = {
-            axis: [(v, s.name, p_sweeps[s.name]) for v, s in rows] for axis, rows in p_rows.items()
-        }
+        perturbed["sweeps"] = sweep_rows(p_sweeps, p_rows)
     runs["perturbed"] = perturbed
-    grid = _phase_runs(
-        "grid", [dense] + [s for _, _, s in settings["grid"]], opts.grid_episodes, opts
-    )
+    grid = phase_runs("grid", [dense] + [s for _, _, s in settings["grid"]], opts.grid_episodes)
     if grid is not None:
         runs["grid_dense"] = grid["dense"]
-        runs["grid"] = [(k, n, s.name, grid[s.name]) for k, n, s in settings["grid"]]
+        runs["grid"] = [
+            (k, n, s.name, grid[s.name]) for k, n, s in settings["grid"] if s.name in grid
+        ]
     # latency: the router methods and baselines in one interleaved group (as stored), the
     # chunk-stride rows with dense in a second one (out/frontier), each speed-up against the
     # dense of its own group
@@ -1677,6 +1714,7 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
         _atomic_json(figure, out / "figure4.json")
     results = build_results(opts, runs, latency, tuning, figure, command, frontier=frontier)
     results["missing"] += [f"{n} (router file missing)" for n in absent]
+    results["missing"] += [f"{phase}: {', '.join(names)}" for phase, names in gaps.items() if names]
     _atomic_json(results, out / "results.json")
     (out / "table.md").write_text(results_markdown(results))
     pareto_plot(results, out / "pareto.png")
