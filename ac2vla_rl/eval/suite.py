@@ -1101,6 +1101,13 @@ def pareto_plot(results: Mapping[str, Any], path: str | os.PathLike) -> Path | N
                     label="ac2 grid: Pareto frontier",
                 )
         curve = _stride_curve(sweeps.get("stride", []), key)
+        if not curve:  # no stride sweep stored: the main table's chunk-stride rows
+            rows = [
+                {**m, "value": int(n.rsplit("-", 1)[1])}
+                for n, m in methods.items()
+                if n.startswith("chunk-stride-")
+            ]
+            curve = _stride_curve(sorted(rows, key=lambda r: r["value"]), key)
         if curve:
             ax.plot(
                 [c[0] for c in curve],
