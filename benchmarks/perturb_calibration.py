@@ -32,12 +32,11 @@ from expert_success import run_seeded  # noqa: E402
 import ac2vla_rl  # noqa: E402
 from ac2vla_rl.eval.suite import (  # noqa: E402
     Setting,
-    _atomic_json,
-    _slug,
     chunk_stride_setting,
     paired_difference,
     run_settings,
 )
+from ac2vla_rl.eval.suite.runner import _atomic_json, _slug  # noqa: E402
 
 __all__ = ["calibration_markdown", "candidates", "choose", "main"]
 

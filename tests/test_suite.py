@@ -23,6 +23,7 @@ from ac2vla_rl.eval.suite import (
     pareto_front,
     run_settings,
     run_suite,
+    runner,
     sweep_settings,
     tuning_grids,
 )
@@ -205,13 +206,13 @@ def test_stored_blocks_are_reused_and_a_changed_setting_runs_again(teacher, tmp_
     assert stored == ["Lift_0_1.json", "Lift_1_1.json"]
 
     calls = []
-    real = suite._worker_block
+    real = runner._worker_block
 
     def counting(setting, *args):
         calls.append(setting.name)
         return real(setting, *args)
 
-    monkeypatch.setattr(suite, "_worker_block", counting)
+    monkeypatch.setattr(runner, "_worker_block", counting)
     again = run_settings(_settings(), ["Lift"], 2, 0, **kw)
     assert calls == [] and again == first
     assert run_settings(_settings(), ["Lift"], 2, 0, stored_only=True, **kw) == first
@@ -244,7 +245,7 @@ def test_a_crashed_run_keeps_its_finished_blocks_and_resumes_to_the_same_result(
 ):
     kw = dict(teacher=teacher, block=1, max_steps=3)
     straight = run_settings(_settings(), ["Lift"], 2, 5, out=tmp_path / "straight", **kw)
-    real = suite._worker_block
+    real = runner._worker_block
     done = []
 
     def crash_on_third(setting, *args):
@@ -253,14 +254,14 @@ def test_a_crashed_run_keeps_its_finished_blocks_and_resumes_to_the_same_result(
         done.append(setting.name)
         return real(setting, *args)
 
-    monkeypatch.setattr(suite, "_worker_block", crash_on_third)
+    monkeypatch.setattr(runner, "_worker_block", crash_on_third)
     with pytest.raises(KeyboardInterrupt):
         run_settings(_settings(), ["Lift"], 2, 5, out=tmp_path / "killed", **kw)
     stored = list((tmp_path / "killed" / "episodes").rglob("*.json"))
     assert len(stored) == 2 and all(
         json.loads(p.read_text())["success"] is not None for p in stored
     )
-    monkeypatch.setattr(suite, "_worker_block", real)
+    monkeypatch.setattr(runner, "_worker_block", real)
     resumed = run_settings(_settings(), ["Lift"], 2, 5, out=tmp_path / "killed", **kw)
     assert resumed == straight
 
@@ -276,7 +277,7 @@ def test_blocks_run_block_then_task_then_setting_so_a_cut_off_run_holds_a_balanc
             raise KeyboardInterrupt("killed")
         return [(True, 1, {"flops_per_step": 1.0}) for _ in indices]
 
-    monkeypatch.setattr(suite, "_worker_block", stub)
+    monkeypatch.setattr(runner, "_worker_block", stub)
     kw = dict(teacher=teacher, out=tmp_path, block=2, max_steps=3)
     with pytest.raises(KeyboardInterrupt):
         run_settings(_settings(), ["Lift", "Door"], 6, 0, **kw)
@@ -466,8 +467,12 @@ def test_the_command_writes_results_table_plots_and_a_recording_then_rebuilds_th
     assert "| visual-only |" in rebuilt.stdout
 
 
-def test_docstring_examples_run():
+@pytest.mark.parametrize(
+    "module", ["", ".settings", ".runner", ".stats", ".tuning", ".tables", ".figures"]
+)
+def test_docstring_examples_run(module):
     import doctest
+    import importlib
 
-    result = doctest.testmod(suite)
+    result = doctest.testmod(importlib.import_module(f"ac2vla_rl.eval.suite{module}"))
     assert result.failed == 0 and result.attempted > 0

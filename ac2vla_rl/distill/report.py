@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ac2vla_rl.eval import TimedPolicy, evaluate_success, wilson_interval
+from ac2vla_rl.eval.episode_log import pool_episode_stats
 
 __all__ = [
     "compare_closed_loop",
@@ -43,16 +44,19 @@ def _pool(per_task: Mapping[str, dict[str, Any]]) -> dict[str, Any]:
     """Pooled over tasks: success over all episodes, the per-step stats weighted by steps."""
     k = sum(r["successes"] for r in per_task.values())
     n = sum(r["episodes"] for r in per_task.values())
-    steps = sum(sum(r["lengths"]) for r in per_task.values())
     out: dict[str, Any] = {
         "success": k / n,
         "success_ci": list(wilson_interval(k, n)),
         "episodes": n,
     }
-    for name in _STATS:
-        if all(name in r for r in per_task.values()):
-            total = sum(r[name] * sum(r["lengths"]) for r in per_task.values())
-            out["flops" if name == "flops_per_step" else name] = total / max(steps, 1)
+    names = [s for s in _STATS if all(s in r for r in per_task.values())]
+    pooled = pool_episode_stats(  # a task's episodes pool as one: their sums and steps
+        [{s: r[s] * sum(r["lengths"]) for s in names} for r in per_task.values()],
+        [sum(r["lengths"]) for r in per_task.values()],
+        names,
+    )
+    for name in names:
+        out["flops" if name == "flops_per_step" else name] = pooled[name]
     out.setdefault("cache_hit_rate", 0.0)
     out["per_task"] = {
         task: {

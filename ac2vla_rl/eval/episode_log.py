@@ -30,16 +30,58 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EpisodeLog", "EpisodeResult", "file_digest"]
+__all__ = ["EpisodeLog", "EpisodeResult", "file_digest", "pool_episode_stats"]
 
 log = logging.getLogger(__name__)
 
 #: one episode's result: (success, length, per-episode sums of the route keys)
 EpisodeResult = tuple[bool, int, dict[str, float]]
+
+
+def pool_episode_stats(
+    stats: Sequence[Mapping[str, float]],
+    lengths: Sequence[int],
+    names: Iterable[str] | None = None,
+) -> dict[str, float]:
+    """Per-step means over episodes of their per-episode sums (an :data:`EpisodeResult`'s
+    stats): for each stat, its sums over the episodes that have it divided by those episodes'
+    steps (``lengths``; at least 1). What every summary of episodes reports (an evaluation, a
+    row of the tables suite, a distillation report pooling its tasks: a group of episodes, its
+    sums and steps, pools as one).
+
+    Args:
+        stats: each episode's ``{stat: sum over its steps}``.
+        lengths: each episode's steps.
+        names: the stats to pool, in this order (those no episode has are left out); None:
+            every stat an episode has, sorted, but ``perturbed_steps``.
+
+    Returns:
+        ``{stat: mean per step}``, then ``"perturbed_episodes"`` (the episodes with a positive
+        ``perturbed_steps``: their object was displaced) when an episode has ``perturbed_steps``.
+
+    Examples:
+        >>> from ac2vla_rl.eval.episode_log import pool_episode_stats
+        >>> stats = [{"flops_per_step": 30.0, "perturbed_steps": 0.0},
+        ...          {"flops_per_step": 10.0, "tokens_kept": 8.0, "perturbed_steps": 1.0}]
+        >>> pool_episode_stats(stats, [3, 1])
+        {'flops_per_step': 10.0, 'tokens_kept': 8.0, 'perturbed_episodes': 1}
+        >>> pool_episode_stats(stats, [3, 1], names=["tokens_kept", "layers_run"])
+        {'tokens_kept': 8.0, 'perturbed_episodes': 1}
+    """
+    if names is None:
+        names = sorted(set().union(*stats) - {"perturbed_steps"})
+    out: dict[str, float] = {}
+    for name in names:
+        have = [(st[name], n) for st, n in zip(stats, lengths, strict=True) if name in st]
+        if have:
+            out[name] = sum(v for v, _ in have) / max(sum(n for _, n in have), 1)
+    if any("perturbed_steps" in st for st in stats):  # episodes whose object was displaced
+        out["perturbed_episodes"] = sum(st.get("perturbed_steps", 0.0) > 0 for st in stats)
+    return out
 
 
 _DIGESTS: dict[tuple[str, float, int], str] = {}

@@ -40,7 +40,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
-from ac2vla_rl.eval.episode_log import EpisodeLog, EpisodeResult
+from ac2vla_rl.eval.episode_log import EpisodeLog, EpisodeResult, pool_episode_stats
 from ac2vla_rl.keys import (
     CACHE_HIT,
     CACHE_REQUEST,
@@ -341,11 +341,7 @@ def evaluate_success(
         "wall_s": time.perf_counter() - start,
         "resumed_episodes": len(done),
     }
-    for stat in sorted(set().union(*stats) - {"perturbed_steps"}):  # per step, over all steps
-        steps = sum(n for st, n in zip(stats, lengths, strict=True) if stat in st)
-        summary[stat] = sum(st[stat] for st in stats if stat in st) / max(steps, 1)
-    if any("perturbed_steps" in st for st in stats):  # episodes whose object was displaced
-        summary["perturbed_episodes"] = sum(st.get("perturbed_steps", 0.0) > 0 for st in stats)
+    summary.update(pool_episode_stats(stats, lengths))  # per step, over all steps
     if "reference_latency_ms" in summary and summary.get("latency_ms"):
         summary["speedup"] = summary["reference_latency_ms"] / summary["latency_ms"]
     if json_path is not None:

@@ -43,6 +43,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 import ac2vla_rl
+from ac2vla_rl.eval.success import make_eval_env
 from ac2vla_rl.models.routing import AXES, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 from ac2vla_rl.safe_load import load_tensordict_file, load_tensordict_folder
@@ -138,8 +139,6 @@ def make_record_env(
         (torch.Size([1]), False)
         >>> env.close()
     """
-    from ac2vla_rl.eval import make_eval_env
-
     config = getattr(policy, "config", None)
     image_size = getattr(config, "image_size", 84)
     env = make_eval_env(task, image_size=image_size, max_steps=max_steps, **env_kwargs)
