@@ -8,6 +8,7 @@ and the short ones fill in after.
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 
 #: the modules that take longest, longest first (a serial run from cold compile caches on the
 #: 2-core CI machine: about 270, 170 (test_suite, before the perturbed suite joined it), 150,
@@ -36,6 +37,12 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def tiny_config():
+    """A new tiny teacher configuration (:func:`_tiny.tiny_vla_config`: 3 layers of width 32)."""
+    return tiny_vla_config()
 
 
 @pytest.fixture

@@ -7,24 +7,23 @@ import math
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 from tensordict import TensorDict
 
 from ac2vla_rl.distill.losses import LossWeights, budget_gate_loss, budget_labels
 from ac2vla_rl.distill.trainer import DistillOptions, train_step, trained_parameters
 from ac2vla_rl.keys import ACTION_CHUNK, CACHE_HIT, FLOPS, LAYER_MASK, P_FULL, TOKEN_MASK
-from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models import DenseVLA
 from ac2vla_rl.models.cache import delta_proxy
 from ac2vla_rl.models.compaction import keep_count
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, token_budget_gate
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
-TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
-
 
 def tiny_teacher(seed: int = 0, dtype: torch.dtype = torch.float32) -> DenseVLA:
     torch.manual_seed(seed)
-    teacher = DenseVLA(VLAConfig(**TINY))
+    teacher = DenseVLA(tiny_vla_config())
     with torch.no_grad():  # a non-zero head, so actions depend on z
         for p in teacher.head.parameters():
             p.add_(torch.randn_like(p) * 0.1)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 from tensordict import TensorDict
 
 from ac2vla_rl.distill import losses
@@ -45,20 +46,11 @@ from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = dict(
-    d_model=32,
-    n_heads=2,
-    n_layers=3,
-    head_width=32,
-    head_heads=2,
-    image_size=32,
-    text_encoder="hashed",
-)
 
 
 def tiny_teacher(seed: int = 0) -> DenseVLA:
     torch.manual_seed(seed)
-    teacher = DenseVLA(VLAConfig(**TINY)).eval()
+    teacher = DenseVLA(tiny_vla_config(image_size=32)).eval()
     with torch.no_grad():  # a non-zero head (it starts at zero), so actions depend on z
         for p in teacher.head.parameters():
             p.add_(torch.randn_like(p) * 0.1)
@@ -189,7 +181,7 @@ def test_hard_in_the_loop_forward_equals_the_routed_inference_forward(weighting,
     from ac2vla_rl.distill.student import relaxed_token_weights
 
     torch.manual_seed(0)
-    teacher = DenseVLA(VLAConfig(**TINY)).double().eval()
+    teacher = DenseVLA(tiny_vla_config(image_size=32)).double().eval()
     routing = RoutingConfig(
         keep_ratio=0.3, num_layers_skipped=1, token_weighting=weighting, prune_after=prune_after
     )
@@ -291,7 +283,7 @@ def test_reuse_labels_judge_the_cached_feature_where_one_was_available(cached):
 
 def test_replay_buffer_draws_consecutive_frames_of_one_episode():
     rb = make_replay_buffer(64, batch_pairs=8)
-    data = frames(24, VLAConfig(**TINY))
+    data = frames(24, tiny_vla_config(image_size=32))
     rb.extend(data)
     torch.manual_seed(0)
     pairs = rb.sample().reshape(8, 2)

@@ -6,6 +6,7 @@ import doctest
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -20,7 +21,8 @@ from ac2vla_rl.models.cache import (
     vision_hash,
 )
 from ac2vla_rl.models.compaction import compact, rope_align, soft_token_scale, topk_mask
-from ac2vla_rl.models.layer_skip import bin_gate, gated_residual, run_gated_blocks
+from ac2vla_rl.models.executor import run_gated_blocks
+from ac2vla_rl.models.layer_skip import bin_gate, gated_residual
 from ac2vla_rl.models.rope import default_positions
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.router import ActionPriorRouter, RouterConfig, pool_text, pool_vision
@@ -28,12 +30,11 @@ from ac2vla_rl.models.routing import METHODS, RoutingConfig, parse_axes
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
 
 CACHE = ("z", "key", "valid", "age", "hits", "requests", "chunk")
-TINY = dict(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, text_encoder="hashed")
 
 
 def tiny_teacher(seed: int = 0, **kw) -> DenseVLA:
     torch.manual_seed(seed)
-    return DenseVLA(VLAConfig(**{**TINY, **kw})).eval()
+    return DenseVLA(tiny_vla_config(**kw)).eval()
 
 
 def obs(batch: int, seed: int = 0, **extra) -> TensorDict:
@@ -160,7 +161,7 @@ def test_bin_gate_threshold_caps_and_forced_budget():
 
 # -- router -------------------------------------------------------------------------------
 def test_router_heads_shapes_init_and_detached_inputs():
-    cfg = VLAConfig(**TINY)
+    cfg = tiny_vla_config()
     router = ActionPriorRouter(cfg, RouterConfig(hidden=16))
     V = torch.randn(2, cfg.n_vision, 32, requires_grad=True)
     E = torch.randn(2, 5, 32, requires_grad=True)
@@ -183,7 +184,7 @@ def test_router_pools_follow_the_paper():
 
 
 def test_action_context_changes_the_gates_and_visual_only_ignores_it():
-    cfg = VLAConfig(**TINY)
+    cfg = tiny_vla_config()
     torch.manual_seed(0)
     V, E = torch.randn(1, 100, 32), torch.randn(1, 4, 32)
     for ctx, expect_change in ((True, True), (False, False)):

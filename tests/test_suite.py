@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 
 from ac2vla_rl.eval import suite
 from ac2vla_rl.eval.suite import (
@@ -27,26 +28,17 @@ from ac2vla_rl.eval.suite import (
     sweep_settings,
     tuning_grids,
 )
-from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models import DenseVLA
 from ac2vla_rl.policy import DenseVLAPolicy
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = dict(
-    d_model=32,
-    n_heads=2,
-    n_layers=3,
-    head_width=32,
-    head_heads=2,
-    image_size=32,
-    text_encoder="hashed",
-)
 
 
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("suite") / "teacher.pt"
     torch.manual_seed(0)
-    model = DenseVLA(VLAConfig(**TINY)).eval()
+    model = DenseVLA(tiny_vla_config(image_size=32)).eval()
     with torch.no_grad():  # a non-zero head, so actions depend on the features
         for p in model.head.parameters():
             p.add_(torch.randn_like(p) * 0.1)

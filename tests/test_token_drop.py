@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from _tiny import tiny_vla_config
 
 from ac2vla_rl.bc import BCOptions, train_bc
-from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models import DenseVLA
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.vla import random_token_mask
 
@@ -20,7 +21,7 @@ from test_pretrain import CFG, demos  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
 import pretrain  # noqa: E402
 
-SMALL = VLAConfig(d_model=32, n_heads=2, n_layers=2, head_width=32, head_heads=2)
+SMALL = tiny_vla_config(n_layers=2)
 
 
 def _batch(n: int = 8, seed: int = 0) -> dict[str, torch.Tensor]:

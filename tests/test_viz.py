@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _tiny import tiny_vla_config
 from rerun.chunk import RrdReader
 from tensordict import TensorDict
 
 import ac2vla_rl
 import ac2vla_rl.policy
-from ac2vla_rl.models import DenseVLA, VLAConfig
+from ac2vla_rl.models import DenseVLA
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy, load_dense_vla
 from ac2vla_rl.viz import (
     ENTITY_PATHS,
@@ -32,7 +33,7 @@ from ac2vla_rl.viz import (
 from ac2vla_rl.viz.__main__ import main as viz_main
 from ac2vla_rl.viz.record import load_rollout, make_policy, record, replay
 
-TINY = VLAConfig(d_model=32, n_heads=2, n_layers=3, head_width=32, head_heads=2, image_size=32)
+TINY = tiny_vla_config(image_size=32)
 
 
 def read_recording(path: Path) -> dict[str, dict[str, list]]:

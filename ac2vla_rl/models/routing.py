@@ -16,6 +16,14 @@ Examples:
     (0.6, ['cache', 'layers', 'tokens'])
     >>> sorted(parse_axes("tokens+layers"))
     ['layers', 'tokens']
+    >>> RoutingConfig(keep_count=25).keep, RoutingConfig(keep_ratio=1.0).keep  # 25 tokens; all
+    (25, 1.0)
+    >>> sorted(RoutingConfig(method="fastv-style").axes)  # "routed": every axis it has
+    ['tokens']
+    >>> RoutingConfig(method="static-layer-drop", mode="tokens")
+    Traceback (most recent call last):
+    ...
+    ValueError: method 'static-layer-drop' has no tokens axis (mode='tokens'); its axes: layers (mode='routed' turns on every axis a method has, 'dense' none)
     >>> RoutingConfig(method="fastv")
     Traceback (most recent call last):
     ...
@@ -25,6 +33,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -90,14 +99,30 @@ class RoutingConfig:
             "static-layer-drop, chunk-stride"
         },
     )
-    #: the axes on: "routed" (cache, tokens, layers), "dense" (none), one axis, or "a+b"
+    #: the axes on: "routed" (every axis the method has: cache, tokens and layers for ac2 and
+    #: visual-only), "dense" (none), one axis, or "a+b". A named axis the method does not have
+    #: (:data:`METHODS`) is refused
     mode: str = field(
         default="routed",
-        metadata={"help": "axes on: routed (all three), dense, cache, tokens, layers, or a+b"},
+        metadata={
+            "help": "axes on: routed (every axis the method has), dense, cache, tokens, layers, "
+            "or a+b"
+        },
     )
-    #: vision tokens kept when pruning: a ratio in (0, 1] (0.4: the paper's max pruning 0.6), or
-    #: an int count (Python API)
-    keep_ratio: float = field(default=0.4, metadata={"help": "vision tokens kept when pruning"})
+    #: vision tokens kept when pruning, as a share of them in (0, 1] (1.0: all; 0.4: the
+    #: paper's max pruning 0.6); always a float: a number of tokens is ``keep_count``
+    keep_ratio: float = field(
+        default=0.4, metadata={"help": "share of the vision tokens kept when pruning, in (0, 1]"}
+    )
+    #: vision tokens kept when pruning, as a number of tokens (>= 1; more than the teacher has
+    #: keeps them all); replaces ``keep_ratio`` when set (None: ``keep_ratio`` decides).
+    #: :attr:`keep` is what routing uses
+    keep_count: int | None = field(
+        default=None,
+        metadata={
+            "help": "number of vision tokens kept when pruning, >= 1 (none: --keep-ratio decides)"
+        },
+    )
     #: reuse request threshold: request when p_cache >= tau_cache (1.0 disables reuse)
     tau_cache: float = field(
         default=0.2, metadata={"help": "cache reuse request threshold (1.0 disables reuse)"}
@@ -197,14 +222,41 @@ class RoutingConfig:
             raise ValueError(
                 f"unknown method {self.method!r}; accepted: {', '.join(sorted(METHODS))}"
             )
-        parse_axes(self.mode)
+        asked = parse_axes(self.mode)
+        if self.mode not in ("dense", "routed"):  # the named axes: each one the method's
+            has = METHODS[self.method]
+            missing = [a for a in AXES if a in asked and a not in has]
+            if missing:
+                raise ValueError(
+                    f"method {self.method!r} has no {' or '.join(missing)} "
+                    f"axis (mode={self.mode!r}); its axes: {', '.join(has)} (mode='routed' "
+                    "turns on every axis a method has, 'dense' none)"
+                )
         k = self.keep_ratio
         if isinstance(k, bool) or not isinstance(k, int | float):
-            raise TypeError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k!r}")
-        if isinstance(k, float) and not 0.0 < k <= 1.0:
+            raise TypeError(
+                f"keep_ratio must be a float share in (0, 1] (a number of tokens: keep_count), "
+                f"got {k!r}"
+            )
+        if isinstance(k, int):
+            message = (
+                f"keep_ratio={k} is an int: keep_ratio is the share of the vision tokens kept, "
+                f"a float in (0, 1] (keep_ratio=1.0 keeps all); for a number of tokens use "
+                f"keep_count={k}"
+            )
+            if k < 1:
+                raise ValueError(message)
+            # an int count is read as a count until the routed step reads ``keep`` and the
+            # behaviour fixture's count case reads keep_count; then this raises ValueError
+            warnings.warn(message, FutureWarning, stacklevel=3)
+        elif not 0.0 < k <= 1.0:
             raise ValueError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k}")
-        if isinstance(k, int) and k < 1:
-            raise ValueError(f"keep_ratio as a token count must be >= 1, got {k}")
+        c = self.keep_count
+        if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
+            raise ValueError(
+                f"keep_count must be an int number of tokens >= 1 or None (a share: "
+                f"keep_ratio), got {c!r}"
+            )
         if self.token_weighting not in TOKEN_WEIGHTINGS:
             raise ValueError(
                 f"unknown token_weighting {self.token_weighting!r}; accepted: "
@@ -247,6 +299,13 @@ class RoutingConfig:
         return parse_axes(self.mode) & frozenset(METHODS[self.method])
 
     @property
+    def keep(self) -> float | int:
+        """The vision tokens kept when pruning, as routing passes it down (the ``keep`` of
+        :func:`~ac2vla_rl.models.compaction.keep_count`): ``keep_count`` (an int number of
+        tokens) when set, else ``keep_ratio`` (a float share)."""
+        return self.keep_ratio if self.keep_count is None else self.keep_count
+
+    @property
     def uses_router(self) -> bool:
         """True for the methods whose gates come from a learned router."""
         return self.method in ROUTER_METHODS
@@ -264,8 +323,13 @@ class RoutingConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict (stored in router checkpoints)."""
-        return asdict(self)
+        """Plain dict (stored in router checkpoints); without ``keep_count`` when it is None, so
+        a config that does not set it has the dict (and checkpoint) it had before the field
+        existed."""
+        data = asdict(self)
+        if data["keep_count"] is None:
+            del data["keep_count"]
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RoutingConfig:
