@@ -1,7 +1,6 @@
 """No import cycles in ``ac2vla_rl``: the package's import graph, built from the source (AST),
 counting every import statement wherever it is (module level, inside functions, under
-``if TYPE_CHECKING:``), has no cycle but the known ones inside :mod:`ac2vla_rl.models`
-(:data:`MODELS_PENDING`).
+``if TYPE_CHECKING:``), has no cycle.
 
 Edges: ``import a.b.c`` is an edge to ``a.b.c``; ``from a.b import c`` is an edge to the module
 ``a.b.c`` when there is one, else to ``a.b`` (so a package ``__init__`` importing its
@@ -23,14 +22,6 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ac2vla_rl"
-
-#: the cycles inside ac2vla_rl.models, as the sets of modules of their strongly connected
-#: components (a component allowed to shrink). The models seam work removes them: empty this
-#: then.
-MODELS_PENDING: list[frozenset[str]] = [
-    frozenset({"ac2vla_rl.models.compiled", "ac2vla_rl.models.vla"}),
-    frozenset({"ac2vla_rl.models.methods", "ac2vla_rl.models.routed"}),
-]
 
 
 def modules(root: Path = PACKAGE) -> dict[str, Path]:
@@ -153,20 +144,10 @@ def _cycle_text(graph: Mapping[str, Iterable[str]], comp: frozenset[str]) -> str
     )
 
 
-def unexpected_cycles(graph: Mapping[str, Iterable[str]]) -> list[frozenset[str]]:
-    """The components that are not within one of :data:`MODELS_PENDING`."""
-    return [c for c in components(graph) if not any(c <= known for known in MODELS_PENDING)]
-
-
-def test_no_import_cycles_but_the_pending_models_ones():
+def test_the_package_has_no_import_cycle():
     graph = import_graph()
-    bad = unexpected_cycles(graph)
+    bad = components(graph)
     assert not bad, "import cycles:\n" + "\n".join(_cycle_text(graph, c) for c in bad)
-
-
-def test_pending_cycles_lie_inside_models():
-    for comp in MODELS_PENDING:
-        assert all(m == "ac2vla_rl.models" or m.startswith("ac2vla_rl.models.") for m in comp)
 
 
 def test_the_recorder_imports_first_in_a_fresh_interpreter():

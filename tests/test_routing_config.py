@@ -21,25 +21,22 @@ INT_MESSAGE = (
     r"keep_ratio=1 is an int: keep_ratio is the share of the vision tokens kept, a float in "
     r"\(0, 1\] \(keep_ratio=1.0 keeps all\); for a number of tokens use keep_count=1"
 )
-SEAM = "routed.py reads routing.keep after the seam refactor"
 
 
 # -- keep_ratio: a float share ------------------------------------------------------------------
-def test_an_int_keep_ratio_names_the_float_share_and_keep_count():
-    """Until the routed step reads ``keep`` (and the behaviour fixture's ``ac2-tokens-count``
-    case moves to keep_count), an int ``keep_ratio`` still counts tokens, with the message as a
-    FutureWarning; an int below 1 is refused already."""
-    with pytest.warns(FutureWarning, match=INT_MESSAGE):
-        cfg = RoutingConfig(keep_ratio=1)
-    assert cfg.keep == 1
+def test_keep_ratio_1_is_refused_as_ambiguous():
+    """``keep_ratio=1`` (an int: one token?) against ``1.0`` (every token): refused, with the
+    message naming the float share and ``keep_count``."""
+    with pytest.raises(ValueError, match=INT_MESSAGE):
+        RoutingConfig(keep_ratio=1)
     with pytest.raises(ValueError, match=r"keep_ratio=0 is an int: .* use keep_count=0"):
         RoutingConfig(keep_ratio=0)
 
 
-@pytest.mark.xfail(strict=True, reason=SEAM + " (then an int keep_ratio raises ValueError)")
-def test_an_int_keep_ratio_is_refused():
-    with pytest.raises(ValueError, match=INT_MESSAGE):
-        RoutingConfig(keep_ratio=1)
+def test_an_int_count_above_1_still_counts_and_is_deprecated():
+    with pytest.warns(FutureWarning, match=r"keep_ratio=25 is an int: .* use keep_count=25"):
+        cfg = RoutingConfig(keep_ratio=25)
+    assert cfg.keep == 25
 
 
 @pytest.mark.parametrize("share", [1e-3, 0.2, 0.4, 0.5, 1.0])
@@ -113,7 +110,6 @@ def test_a_routed_step_keeps_the_share(tiny_config):
     assert kept == [keep_count(tiny_config.n_vision, 0.3)] * 2
 
 
-@pytest.mark.xfail(strict=True, reason=SEAM)
 def test_a_routed_step_keeps_exactly_keep_count_tokens(tiny_config):
     assert _kept(RoutingConfig(mode="tokens", keep_count=7), tiny_config) == [7, 7]
 

@@ -17,7 +17,6 @@ kill resumes each task where it stopped (``--no-resume`` starts over).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -145,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
     resume_key = {
         "checkpoint": file_digest(opts.checkpoint),
         "router": file_digest(router),
-        "routing": dataclasses.asdict(r) if routed else None,
+        "routing": r.to_dict() if routed else None,
         "blind": opts.blind,
         "ensemble": opts.ensemble,
         "compile": opts.compile,

@@ -36,19 +36,17 @@ Examples:
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
 
-from ac2vla_rl.models.backbone import Attention, Block
+from ac2vla_rl.models.backbone import keyweighted_attention, keyweighted_block
 from ac2vla_rl.models.compaction import cell_sizes, topk_mask
-from ac2vla_rl.models.layer_skip import gated_residual
+from ac2vla_rl.models.executor import run_backbone
 from ac2vla_rl.models.methods import routing_bin_gate
-from ac2vla_rl.models.rope import RopeAngles, apply_rope
+from ac2vla_rl.models.routable import RoutableVLA
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.routing import RoutingConfig
-from ac2vla_rl.models.vla import DenseVLA
 
 __all__ = [
     "LAYER_RELAXATIONS",
@@ -72,35 +70,8 @@ def straight_through(hard: torch.Tensor, soft: torch.Tensor) -> torch.Tensor:
     return hard.to(soft.dtype) + soft - soft.detach()
 
 
-def keyweighted_attention(
-    attn: Attention, x: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
-) -> torch.Tensor:
-    """:class:`~ac2vla_rl.models.backbone.Attention` with multiplicative key weights ``m``
-    ``[B, S]``: ``w_ij = m_j exp(s_ij) / sum_k m_k exp(s_ik)``. With ``m`` in ``{0, 1}`` this is
-    the key-padding-masked attention (pruning the tokens with ``m_j = 0``), and it is
-    differentiable in ``m`` (also at ``m_j = 0``)."""
-    b, s, d = x.shape
-    q, k, v = attn.qkv(x).view(b, s, 3, attn.n_heads, d // attn.n_heads).unbind(2)
-    q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, S, Dh]
-    if angles is not None:
-        q, k = apply_rope(q, angles), apply_rope(k, angles)
-    scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
-    m = key_weights.to(scores.dtype)[:, None, None, :]
-    e = torch.exp(scores - scores.amax(-1, keepdim=True).detach()) * m
-    w = e / e.sum(-1, keepdim=True).clamp_min(1e-30)
-    return attn.proj((w @ v).transpose(1, 2).reshape(b, s, d))
-
-
-def keyweighted_block(
-    block: Block, h: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
-) -> torch.Tensor:
-    """One pre-norm :class:`~ac2vla_rl.models.backbone.Block` with :func:`keyweighted_attention`."""
-    h = h + keyweighted_attention(block.attn, block.ln1(h), angles, key_weights)
-    return h + block.mlp(block.ln2(h))
-
-
 def keyweighted_z(
-    teacher: DenseVLA,
+    teacher: RoutableVLA,
     V: torch.Tensor,
     E: torch.Tensor,
     text_mask: torch.Tensor | None,
@@ -114,20 +85,22 @@ def keyweighted_z(
     differentiable. The first ``prune_after`` layers attend to every token (the key weights
     apply from that layer on, as ``RoutingConfig.prune_after`` prunes at inference)."""
     tokens, positions, kpm = teacher.assemble(V, E, text_mask, proprio)
-    b, s = tokens.shape[:2]
-    m = torch.ones(b, s, device=tokens.device, dtype=tokens.dtype)
+    m = torch.ones(tokens.shape[:2], device=tokens.device, dtype=tokens.dtype)
     if kpm is not None:
         m = m * kpm.to(m.dtype)
-    m_all = m
     if token_weights is not None:
         n_v = V.shape[1]
         m = torch.cat((m[:, :n_v] * token_weights.to(m.dtype), m[:, n_v:]), dim=1)
-    angles = teacher.backbone.rope(positions, tokens.dtype)
-    h = tokens
-    for layer, block in enumerate(teacher.backbone.blocks):
-        f = keyweighted_block(block, h, angles, m_all if layer < prune_after else m)
-        h = f if layer_alpha is None else gated_residual(h, f, layer_alpha[:, layer])
-    return teacher.backbone.ln_f(h[:, -1])
+    run = run_backbone(
+        teacher.backbone,
+        tokens,
+        positions,
+        kpm,
+        layers=layer_alpha,
+        key_weights=m,
+        weights_from=prune_after,
+    )
+    return run.z
 
 
 def relaxed_token_weights(
@@ -139,7 +112,7 @@ def relaxed_token_weights(
     size (:func:`~ac2vla_rl.models.compaction.cell_sizes` of the top-k mask), as at inference."""
     if relaxation not in ("soft", "st"):
         raise ValueError(f"unknown token relaxation {relaxation!r}; accepted: soft, st")
-    hard = topk_mask(scores.detach(), routing.keep_ratio)
+    hard = topk_mask(scores.detach(), routing.keep)
     weights = scores if relaxation == "soft" else straight_through(hard, scores)
     if routing.token_weighting == "cells":
         weights = weights * torch.where(hard, cell_sizes(hard), torch.ones_like(scores))

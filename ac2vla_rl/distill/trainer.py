@@ -253,7 +253,7 @@ class DistillOptions:
         return 1.0 + frac * (self.final_beta - 1.0)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return {**asdict(self), "routing": self.routing.to_dict()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DistillOptions:
@@ -459,7 +459,7 @@ def train_step(
 def _keep_share(routing: RoutingConfig, cfg) -> float:
     from ac2vla_rl.models.compaction import keep_count
 
-    return keep_count(cfg.n_vision, routing.keep_ratio) / cfg.n_vision
+    return keep_count(cfg.n_vision, routing.keep) / cfg.n_vision
 
 
 def _save_round(frames: TensorDictBase, folder: Path) -> None:

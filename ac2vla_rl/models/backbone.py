@@ -26,9 +26,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ac2vla_rl.models.config import VLAConfig
+from ac2vla_rl.models.executor import run_gated_blocks
+from ac2vla_rl.models.flops import backbone_layer_flops
 from ac2vla_rl.models.rope import RopeAngles, apply_rope, rope_angles
 
-__all__ = ["Attention", "Backbone", "Block", "MLP"]
+__all__ = ["Attention", "Backbone", "Block", "MLP", "keyweighted_attention", "keyweighted_block"]
 
 
 class Attention(nn.Module):
@@ -128,12 +130,42 @@ class Block(nn.Module):
         return h + self.mlp(self.ln2(h))
 
 
+def keyweighted_attention(
+    attn: Attention, x: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
+) -> torch.Tensor:
+    """:class:`Attention` with per-sample key weights ``m`` ``[B, S]`` in ``[0, 1]``: every query
+    weighs key ``j``'s softmax term by ``m_j`` (``w_ij = m_j e^{s_ij} / sum_k m_k e^{s_ik}``).
+    With ``m`` in ``{0, 1}`` this is the key-padding-masked attention (pruning the tokens with
+    ``m_j = 0``), and it is differentiable in ``m`` (also at ``m_j = 0``)."""
+    b, s, d = x.shape
+    q, k, v = attn.qkv(x).view(b, s, 3, attn.n_heads, d // attn.n_heads).unbind(2)
+    q, k, v = q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, H, S, Dh]
+    if angles is not None:
+        q, k = apply_rope(q, angles), apply_rope(k, angles)
+    scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    m = key_weights.to(scores.dtype)[:, None, None, :]
+    e = torch.exp(scores - scores.amax(-1, keepdim=True).detach()) * m
+    w = e / e.sum(-1, keepdim=True).clamp_min(1e-30)
+    return attn.proj((w @ v).transpose(1, 2).reshape(b, s, d))
+
+
+def keyweighted_block(
+    block: Block, h: torch.Tensor, angles: RopeAngles | None, key_weights: torch.Tensor
+) -> torch.Tensor:
+    """One pre-norm :class:`Block` with :func:`keyweighted_attention`."""
+    h = h + keyweighted_attention(block.attn, block.ln1(h), angles, key_weights)
+    return h + block.mlp(block.ln2(h))
+
+
 class Backbone(nn.Module):
     """``L`` :class:`Block` s and a final LayerNorm.
 
     ``forward(tokens, positions, key_padding_mask=None)`` returns the final-norm hidden states
-    ``[B, S, d]``. The blocks are in ``self.blocks`` (an ``nn.ModuleList``) and
-    :meth:`rope` gives the shared angles, for callers that run the blocks themselves.
+    ``[B, S, d]``. It implements :class:`~ac2vla_rl.models.routable.RoutableBackbone`: the
+    blocks are in ``self.blocks`` (an ``nn.ModuleList``), :meth:`rope` gives the shared angles,
+    :meth:`run_block` runs one block (with key weights or the last token's score row),
+    :meth:`readout` is ``z = ln_f(h[:, -1])`` and :meth:`block_flops` the analytic cost of a
+    block; :func:`~ac2vla_rl.models.executor.run_backbone` runs them.
 
     Examples:
         >>> import torch
@@ -158,6 +190,42 @@ class Backbone(nn.Module):
         """RoPE angles for ``positions`` ``[B, S]`` or ``[S]``, shared by all blocks."""
         return rope_angles(positions, self.config.head_dim, self.config.rope_base, dtype)
 
+    @property
+    def n_layers(self) -> int:
+        """The number of blocks ``L``."""
+        return len(self.blocks)
+
+    def run_block(
+        self,
+        layer: int,
+        h: torch.Tensor,
+        angles: RopeAngles,
+        mask: torch.Tensor | None,
+        *,
+        key_weights: torch.Tensor | None = None,
+        last_scores: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Block ``layer`` on ``h``: plain (``block(h, angles, mask)``), with key weights
+        ``[B, S]`` instead of the mask (:func:`keyweighted_block`), or also returning the last
+        token's attention ``[B, S]`` (head mean; one extra ``1 x S`` score row per head)."""
+        block = self.blocks[layer]
+        if key_weights is not None:
+            return keyweighted_block(block, h, angles, key_weights)
+        if not last_scores:
+            return block(h, angles, mask)
+        a, scores = block.attn(block.ln1(h), angles, mask, last_scores=True)
+        h = h + a
+        return h + block.mlp(block.ln2(h)), scores
+
+    def readout(self, h: torch.Tensor) -> torch.Tensor:
+        """``z = ln_f(h[:, -1])``: the final-norm hidden state of the last (cognition) token."""
+        return self.ln_f(h[:, -1])
+
+    def block_flops(self, n_tokens: torch.Tensor) -> torch.Tensor:
+        """One block's analytic FLOPs on one sample of ``n_tokens`` tokens (float64 ``[B]``)."""
+        cfg = self.config
+        return backbone_layer_flops(n_tokens.double(), cfg.d_model, cfg.mlp_ratio)
+
     def forward(
         self,
         tokens: torch.Tensor,
@@ -165,7 +233,4 @@ class Backbone(nn.Module):
         key_padding_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         angles = self.rope(positions, tokens.dtype)
-        h = tokens
-        for block in self.blocks:
-            h = block(h, angles, key_padding_mask)
-        return self.ln_f(h)
+        return self.ln_f(run_gated_blocks(self.blocks, tokens, angles, key_padding_mask, None))

@@ -42,6 +42,7 @@ from ac2vla_rl.keys import CACHE_FIELDS
 from ac2vla_rl.models.config import VLAConfig
 
 __all__ = [
+    "CacheLookup",
     "DEFAULT_CHUNK_SHAPE",
     "HASH_MASK",
     "CacheState",
@@ -91,6 +92,20 @@ def cache_layout(
         "requests": ((1,), torch.int64),
         "chunk": ((slots, *chunk_shape), torch.float32),
     }
+
+
+class CacheLookup(NamedTuple):
+    """The cache key and lookup of a step (``B`` envs): ``key`` int64 ``[B, 2]``, ``hit`` bool
+    ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit),
+    ``slot`` ``[B]`` (its slot), ``chunk`` ``[B, H+1, A]`` (the chunk decoded with that feature)
+    and ``lag`` int64 ``[B]`` (the steps since it was computed; 0 on a miss)."""
+
+    key: torch.Tensor
+    hit: torch.Tensor
+    z: torch.Tensor
+    slot: torch.Tensor
+    chunk: torch.Tensor
+    lag: torch.Tensor
 
 
 class CacheState(NamedTuple):

@@ -28,16 +28,14 @@ Examples:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
 
 from ac2vla_rl.models.action_head import shift_chunk
 from ac2vla_rl.models.cache import CacheState, cache_update
-from ac2vla_rl.models.flops import gated_backbone_flops, head_flops, other_flops, vision_flops
-
-if TYPE_CHECKING:
-    from ac2vla_rl.models.vla import DenseVLA
+from ac2vla_rl.models.flops import head_flops, other_flops, vision_flops
+from ac2vla_rl.models.routable import RoutableVLA
 
 __all__ = ["ChunkStrideStep", "chunk_stride_step", "plan_due"]
 
@@ -63,7 +61,7 @@ def plan_due(cache: CacheState, stride: int) -> torch.Tensor:
 
 
 def chunk_stride_step(
-    teacher: DenseVLA,
+    teacher: RoutableVLA,
     stride: int,
     pixels: torch.Tensor,
     proprio: torch.Tensor,
@@ -96,9 +94,9 @@ def chunk_stride_step(
         chunk = chunk.to(chunk_p.dtype)
         chunk[idx] = chunk_p
         # the dense step's FLOPs (dense_step_flops with each sample's instruction length)
-        n_text = t.text.mask[sub(task_id).reshape(-1)].sum(-1)
+        n_text = t.instruction_lengths(sub(task_id))
         fixed = vision_flops(cfg) + other_flops(cfg) + head_flops(cfg, 1, ddim_steps)
-        backbone = gated_backbone_flops(cfg, n_text + cfg.n_vision + 2, cfg.n_layers)
+        backbone = t.backbone_flops(n_text + cfg.n_vision + 2, cfg.n_layers)
         flops[idx] = fixed + backbone.to(flops.dtype)
     none = torch.full((b,), -1, dtype=torch.long, device=dev)
     new = cache_update(

@@ -44,6 +44,7 @@ import torch
 from ac2vla_rl.models.rope import RopeAngles, default_positions
 
 __all__ = [
+    "fastv_keep",
     "Compacted",
     "cell_key_bias",
     "cell_sizes",
@@ -172,6 +173,19 @@ def compact_topk(
     index = scores.topk(k, dim=-1).indices.sort(dim=-1).values  # pi, in original order
     mask = torch.zeros(b, n, dtype=torch.bool, device=tokens.device).scatter_(-1, index, True)
     return tokens.gather(1, index[..., None].expand(b, k, d)), index, mask
+
+
+def fastv_keep(attention: torch.Tensor, n_vision: int, keep: float | int) -> torch.Tensor:
+    """FastV-style ranking: keep mask ``[B, n_vision]`` of the vision tokens the last token
+    attends to most (``attention`` ``[B, S]``, vision tokens first; :func:`topk_mask`).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.compaction import fastv_keep
+        >>> fastv_keep(torch.tensor([[0.1, 0.5, 0.2, 0.2]]), 3, 1).tolist()
+        [[False, True, False]]
+    """
+    return topk_mask(attention[:, :n_vision], keep)
 
 
 def compact_hidden(

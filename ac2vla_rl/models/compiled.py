@@ -44,16 +44,14 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch import nn
 from torch.utils import _pytree as pytree
 
 from ac2vla_rl.models.rope import RopeAngles
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ac2vla_rl.models.vla import DenseVLA
+from ac2vla_rl.models.routable import RoutableVLA
 
 __all__ = [
     "BATCH_BUCKETS",
@@ -156,7 +154,7 @@ class CompiledVLA:
 
     def __init__(
         self,
-        vla: DenseVLA,
+        vla: RoutableVLA,
         *,
         mode: str | None = None,
         buckets: Sequence[int] = BATCH_BUCKETS,
@@ -199,10 +197,9 @@ class CompiledVLA:
         self._vision = torch.compile(_vision, **opts)
         self._block = torch.compile(_block, **opts)
         self._ddim = torch.compile(_ddim, **opts)
-        blocks = vla.backbone.blocks
         #: callables ``block(h, angles, mask)`` in the backbone's order, each through the
-        #: shared compiled graph
-        self.blocks: list[Callable[..., torch.Tensor]] = [self._bind(block) for block in blocks]
+        #: shared compiled graph (the executor runs them)
+        self.blocks: list[Callable[..., torch.Tensor]] = list(map(self._bind, vla.backbone.blocks))
 
     def _bind(self, block: nn.Module) -> Callable[..., torch.Tensor]:
         def run(h: torch.Tensor, angles: RopeAngles, mask: torch.Tensor | None) -> torch.Tensor:

@@ -33,22 +33,18 @@ Examples:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import torch
 
-from ac2vla_rl.models.backbone import Block
-from ac2vla_rl.models.cache import quantize_delta_norm
-from ac2vla_rl.models.compaction import compact_hidden, topk_mask
-from ac2vla_rl.models.flops import fastv_backbone_flops, gated_backbone_flops
+from ac2vla_rl.models.cache import CacheLookup, CacheState, quantize_delta_norm
+from ac2vla_rl.models.compaction import fastv_keep, topk_mask
+from ac2vla_rl.models.executor import Prune, run_backbone
+from ac2vla_rl.models.flops import fastv_backbone_flops
 from ac2vla_rl.models.layer_skip import bin_gate
-from ac2vla_rl.models.rope import RopeAngles
+from ac2vla_rl.models.routable import RoutableBackbone, RoutableVLA
 from ac2vla_rl.models.router import cache_cue
-
-if TYPE_CHECKING:
-    from ac2vla_rl.models.cache import CacheState
-    from ac2vla_rl.models.routed import CacheLookup, RoutedVLA
-    from ac2vla_rl.models.routing import RoutingConfig
+from ac2vla_rl.models.routing import RoutingConfig
 
 __all__ = [
     "BackboneOut",
@@ -64,6 +60,25 @@ __all__ = [
     "gate_source",
     "routing_bin_gate",
 ]
+
+
+class RoutedVLA(Protocol):
+    """What a gate source reads of the routed model
+    (:class:`~ac2vla_rl.models.routed.RoutedVLA`; a protocol here, so that this module does
+    not import the one that imports it)."""
+
+    teacher: RoutableVLA
+    routing: RoutingConfig
+    router_config: Any
+    axes: tuple[str, ...]
+    static_layer_mask: torch.Tensor
+
+    @property
+    def config(self) -> Any: ...
+
+    def route(self, *args: Any) -> Any: ...
+
+    def backbone_z(self, *args: Any) -> tuple[torch.Tensor, torch.Tensor]: ...
 
 
 class Gates(NamedTuple):
@@ -144,15 +159,15 @@ class GateSource:
         """``z`` and FLOPs of the compacted (``token_mask``), layer-gated (``layer_mask``)
         backbone."""
         z, n_tok = routed.backbone_z(V, E, text_mask, proprio, token_mask, layer_mask)
-        cfg = routed.config
+        cfg, t = routed.config, routed.teacher
         if n_tok.dim() == 2:  # pruned after routing.prune_after layers: tokens before, after
             p = routed.routing.prune_after
             first = p if layer_mask is None else layer_mask[:, :p].sum(-1)
             later = cfg.n_layers - p if layer_mask is None else layer_mask[:, p:].sum(-1)
-            flops = gated_backbone_flops(cfg, n_tok[:, 0], first)
-            return BackboneOut(z, flops + gated_backbone_flops(cfg, n_tok[:, 1], later))
+            flops = t.backbone_flops(n_tok[:, 0], first)
+            return BackboneOut(z, flops + t.backbone_flops(n_tok[:, 1], later))
         runs = cfg.n_layers if layer_mask is None else layer_mask.sum(-1)
-        return BackboneOut(z, gated_backbone_flops(cfg, n_tok, runs))
+        return BackboneOut(z, t.backbone_flops(n_tok, runs))
 
 
 class RouterGates(GateSource):
@@ -182,7 +197,7 @@ class RouterGates(GateSource):
         return Gates(out.p_cache, out.token_scores, out.layer_probs, cue, out.p_full)
 
     def token_mask(self, routed, scores):
-        return topk_mask(scores, routed.routing.keep_ratio)
+        return topk_mask(scores, routed.routing.keep)
 
     def layer_mask(self, routed, probs, n):
         return routing_bin_gate(probs, routed.routing)
@@ -200,23 +215,16 @@ def routing_bin_gate(probs: torch.Tensor, routing: RoutingConfig) -> torch.Tenso
 
 
 def block_with_last_attention(
-    block: Block, h: torch.Tensor, angles: RopeAngles, key_padding_mask: torch.Tensor | None
+    backbone: RoutableBackbone,
+    layer: int,
+    h: torch.Tensor,
+    angles: Any,
+    key_padding_mask: torch.Tensor | None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One block's forward, also returning the last token's attention ``[B, S]`` (head mean).
-
-    The same computation as ``block(h, angles, mask)``; the attention weights come from
-    ``Attention(..., last_scores=True)``: one extra ``1 x S`` score row per head, not a second
-    pass.
-    """
-    a, scores = block.attn(block.ln1(h), angles, key_padding_mask, last_scores=True)
-    h = h + a
-    return h + block.mlp(block.ln2(h)), scores
-
-
-def fastv_keep(attention: torch.Tensor, n_vision: int, keep: float | int) -> torch.Tensor:
-    """FastV-style ranking: keep mask ``[B, n_vision]`` of the vision tokens the last token
-    attends to most (``attention`` ``[B, S]``, vision tokens first)."""
-    return topk_mask(attention[:, :n_vision], keep)
+    """Block ``layer``'s forward, also returning the last token's attention ``[B, S]`` (head
+    mean): ``backbone.run_block(..., last_scores=True)``, the same computation as the plain
+    block plus one extra ``1 x S`` score row per head, not a second pass."""
+    return backbone.run_block(layer, h, angles, key_padding_mask, last_scores=True)
 
 
 class FastVGates(GateSource):
@@ -239,24 +247,14 @@ class FastVGates(GateSource):
         text_mask: torch.Tensor | None,
         proprio: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``fastv_layer`` full layers, rank by the last token's attention in the next layer,
-        then the rest on the kept vision tokens. Returns ``(z, keep mask, scores)``."""
+        """``fastv_layer`` full layers, rank by the last token's attention in the next layer
+        (:func:`fastv_keep`, inside the executor's score-row :class:`Prune`), then the rest on
+        the kept vision tokens. Returns ``(z, keep mask, scores)``."""
         t = routed.teacher
-        layer = routed.routing.fastv_layer
-        n_v = V.shape[1]
+        prune = Prune(routed.routing.fastv_layer + 1, keep=routed.routing.keep, n_vision=V.shape[1])
         tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        angles = t.backbone.rope(positions, tokens.dtype)
-        blocks = t.backbone.blocks
-        h = tokens
-        for block in blocks[:layer]:
-            h = block(h, angles, kpm)
-        h, attn = block_with_last_attention(blocks[layer], h, angles, kpm)
-        keep = fastv_keep(attn, n_v, routed.routing.keep_ratio)
-        h, angles, kpm, _ = compact_hidden(h, keep, angles, kpm)
-        for block in blocks[layer + 1 :]:
-            h = block(h, angles, kpm)
-        scores = attn[:, :n_v] / attn[:, :n_v].amax(-1, keepdim=True).clamp_min(1e-12)
-        return t.backbone.ln_f(h[:, -1]), keep, scores
+        run = run_backbone(t.backbone, tokens, positions, kpm, prune=prune)
+        return run.z, run.token_mask, run.scores
 
 
 class SimilarityCacheGates(GateSource):

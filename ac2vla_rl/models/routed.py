@@ -53,6 +53,7 @@ from torch import nn
 
 from ac2vla_rl.models.action_head import shift_chunk
 from ac2vla_rl.models.cache import (
+    CacheLookup,
     CacheState,
     cache_key,
     cache_lookup,
@@ -67,21 +68,18 @@ from ac2vla_rl.models.chunk_stride import chunk_stride_step
 from ac2vla_rl.models.compaction import (
     _cell_sizes,
     cell_key_bias,
-    cell_sizes,
-    compact_hidden,
     compact_topk,
     keep_count,
     soft_token_scale,
 )
+from ac2vla_rl.models.executor import Prune, run_backbone
 from ac2vla_rl.models.flops import (
-    gated_backbone_flops,
     hash_flops,
     head_flops,
     other_flops,
     proprio_token_flops,
     vision_flops,
 )
-from ac2vla_rl.models.layer_skip import run_gated_blocks
 from ac2vla_rl.models.methods import Gates, gate_source
 from ac2vla_rl.models.router import (
     ActionPriorRouter,
@@ -98,20 +96,6 @@ __all__ = ["CacheLookup", "RoutedStep", "RoutedVLA"]
 #: how many distinct sets of executed layers a compiled routed step fuses into one graph each
 #: (per sub-batch bucket and sequence); steps with other sets call the shared per-block graphs
 FUSED_LAYER_SETS = 4
-
-
-class CacheLookup(NamedTuple):
-    """The cache key and lookup of a step (``B`` envs): ``key`` int64 ``[B, 2]``, ``hit`` bool
-    ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit),
-    ``slot`` ``[B]`` (its slot), ``chunk`` ``[B, H+1, A]`` (the chunk decoded with that feature)
-    and ``lag`` int64 ``[B]`` (the steps since it was computed; 0 on a miss)."""
-
-    key: torch.Tensor
-    hit: torch.Tensor
-    z: torch.Tensor
-    slot: torch.Tensor
-    chunk: torch.Tensor
-    lag: torch.Tensor
 
 
 class RoutedStep(NamedTuple):
@@ -164,6 +148,34 @@ class RoutedStep(NamedTuple):
             flops=flops,
             cache=None,
         )
+
+
+class StepFront(NamedTuple):
+    """Lines 1-9 of a step (:meth:`RoutedVLA.front`): the vision tokens ``V`` ``[B, N_v, d]``,
+    the instruction tokens ``E`` and their mask, the cache lookup (None without the cache
+    axis), the gates (None when no axis is on), and the compiled stages that ran them (None:
+    eager)."""
+
+    V: torch.Tensor
+    E: torch.Tensor
+    text_mask: torch.Tensor | None
+    look: CacheLookup | None
+    gates: Gates | None
+    fast: Any
+
+
+class MissRun(NamedTuple):
+    """Lines 12-16 of a step for the whole batch (:meth:`RoutedVLA.run_misses`): ``z``
+    ``[B, d]``, the counted FLOPs ``[B]`` (float64), what ran (``token_mask`` ``[B, N_v]``,
+    ``layer_mask`` ``[B, L]``), the token scores (a method that chooses its tokens inside the
+    backbone reports its own) and whether the fused compiled graph ran them."""
+
+    z: torch.Tensor
+    flops: torch.Tensor
+    token_mask: torch.Tensor
+    layer_mask: torch.Tensor
+    token_scores: torch.Tensor | None
+    fused: bool
 
 
 class RoutedVLA(nn.Module):
@@ -229,7 +241,7 @@ class RoutedVLA(nn.Module):
         # the hash's normalisation; set from typical scenes by calibrate_hash (until then: the
         # mean of the position embeddings and the patch bias, the constant part of v_bar)
         with torch.no_grad():
-            center = teacher.vision.position_embeddings().mean(0) + teacher.vision.patch.bias
+            center = teacher.vision_center()
         self.register_buffer("hash_center", center.detach().clone())
         self.register_buffer("hash_scale", torch.ones(cfg.d_model))
         self.hash_calibrated = False
@@ -250,7 +262,7 @@ class RoutedVLA(nn.Module):
     def _check(routing: RoutingConfig, cfg) -> None:
         """The options that depend on the teacher."""
         L = cfg.n_layers
-        keep_count(cfg.n_vision, routing.keep_ratio)  # validates
+        keep_count(cfg.n_vision, routing.keep)  # validates
         n = routing.num_layers_skipped
         if n is not None and not 0 <= n < L:
             raise ValueError(f"num_layers_skipped must be in [0, {L - 1}], got {n}")
@@ -406,10 +418,23 @@ class RoutedVLA(nn.Module):
         layer_mask: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Lines 12-16: ``Compact`` and ``RoPEAlign`` (``token_mask``), the layer-gated backbone
-        (``layer_mask``); returns ``z`` and the tokens in the sequence per sample ``[B]``."""
+        (``layer_mask``); returns ``z`` and the tokens in the sequence per sample ``[B]``
+        (``[B, 2]``, before and after, when ``routing.prune_after`` prunes mid-backbone)."""
         t = self.teacher
+        cells = self.routing.token_weighting == "cells"
         if token_mask is not None and self.routing.prune_after > 0:
-            return self._late_pruned_z(V, E, text_mask, proprio, token_mask, layer_mask)
+            tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
+            prune = Prune(self.routing.prune_after, token_mask, cells=cells)
+            run = run_backbone(
+                t.backbone,
+                tokens,
+                positions,
+                kpm,
+                layers=layer_mask,
+                prune=prune,
+                blocks=t.inference_blocks(),
+            )
+            return run.z, run.n_tokens
         if token_mask is not None:
             return t.compacted_z(
                 V,
@@ -418,7 +443,7 @@ class RoutedVLA(nn.Module):
                 proprio,
                 token_mask,
                 layer_mask,
-                cells=self.routing.token_weighting == "cells",
+                cells=cells,
                 blocks=t.inference_blocks(),
                 timer=self.timer,
             )
@@ -426,41 +451,6 @@ class RoutedVLA(nn.Module):
         return t.gated_z(
             tokens, positions, kpm, layer_mask, blocks=t.inference_blocks(), timer=self.timer
         )
-
-    def _late_pruned_z(
-        self,
-        V: torch.Tensor,
-        E: torch.Tensor,
-        text_mask: torch.Tensor | None,
-        proprio: torch.Tensor,
-        token_mask: torch.Tensor,
-        layer_mask: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`backbone_z` with ``routing.prune_after = p > 0``: the first ``p`` (gated)
-        layers on the full sequence, then ``Compact`` of the hidden states (the kept vision
-        tokens and every other token, their RoPE angles gathered with them: the same
-        coordinates as in the dense sequence), then the other layers. Returns ``z`` and the
-        tokens per sample ``[B, 2]`` (before and after the pruning)."""
-        t = self.teacher
-        p = self.routing.prune_after
-        tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        b = tokens.shape[0]
-        angles = t.backbone.rope(positions, tokens.dtype)
-        blocks = t.inference_blocks()
-        first = None if layer_mask is None else layer_mask[:, :p]
-        h = run_gated_blocks(blocks[:p], tokens, angles, kpm, first)
-        n_full = torch.full((b,), h.shape[1], device=V.device) if kpm is None else kpm.sum(-1)
-        h, angles, kpm, idx = compact_hidden(h, token_mask, angles, kpm)
-        attn_mask = kpm
-        if self.routing.token_weighting == "cells":
-            k = int(token_mask[0].sum())
-            bias = torch.zeros(h.shape[:2], device=V.device, dtype=h.dtype)
-            bias[:, :k] = cell_key_bias(cell_sizes(token_mask).gather(1, idx[:, :k]).to(h.dtype))
-            attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
-        later = None if layer_mask is None else layer_mask[:, p:]
-        h = run_gated_blocks(blocks[p:], h, angles, attn_mask, later)
-        n_pruned = torch.full_like(n_full, h.shape[1]) if kpm is None else kpm.sum(-1)
-        return t.backbone.ln_f(h[:, -1]), torch.stack((n_full, n_pruned), dim=-1)
 
     def soft_z(
         self,
@@ -477,11 +467,8 @@ class RoutedVLA(nn.Module):
         if token_scores is not None:
             V = soft_token_scale(V, token_scores)
         tokens, positions, kpm = t.assemble(V, E, text_mask, proprio)
-        angles = t.backbone.rope(positions, tokens.dtype)
-        h = run_gated_blocks(
-            t.backbone.blocks, tokens, angles, kpm, layer_alpha, soft=layer_alpha is not None
-        )
-        return t.backbone.ln_f(h[:, -1])
+        soft = layer_alpha is not None
+        return run_backbone(t.backbone, tokens, positions, kpm, layers=layer_alpha, soft=soft).z
 
     # -- one control step ---------------------------------------------------------------
     @torch.no_grad()
@@ -501,206 +488,281 @@ class RoutedVLA(nn.Module):
         """Algorithm 1 for a batch of envs (see the module docstring); ``delta_norm`` ``[B, 1]``
         is ``||Delta a||`` (``action_delta_norm``); ``cache`` is required when the cache axis is
         on."""
-        t, cfg, source, axes = self.teacher, self.config, self.source, self.axes
-        b, n_v, L, dev = pixels.shape[0], cfg.n_vision, cfg.n_layers, pixels.device
-        timer = self.timer
-        if timer is not None:
-            timer.start()
-        if "cache" in axes and cache is None:
+        if self.timer is not None:
+            self.timer.start()
+        if "cache" in self.axes and cache is None:
             raise ValueError(
                 "the cache axis is on but no cache state was given: add "
                 "CognitionCacheTransform(slots, feature_dim) to the env"
             )
-        if self.method == "chunk-stride" and "cache" in axes:  # nothing of the below runs
+        if self.method == "chunk-stride" and "cache" in self.axes:  # nothing of the below runs
             return self._chunk_stride(pixels, proprio, task_id, cache, generator, ddim_steps)
-        flops = torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64)
-        fast = t._fast()
-        if fast is None:
-            # lines 1-3: vision tokens, instruction tokens
-            V = t.encode_vision(pixels)
-            E, text_mask = t.embed_text(task_id)
-            if timer is not None:
-                timer.lap("vision")
-            # lines 4-9: the cache key and lookup, then the gates (the probe is in the cue)
-            look = self.lookup(V, source.key_norm(delta_norm), cache) if "cache" in axes else None
-            if timer is not None:
-                timer.lap("hash+lookup")
-            gates = self.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
-            if timer is not None:
-                timer.lap("router")
-        else:  # the same, as one compiled graph
-            t.text.check_ids(task_id)
-            V, E, text_mask, look, gates = fast.call(
-                "front",
-                _front,
-                b,
-                self,
-                pixels,
-                task_id,
-                prev_action,
-                step_count,
-                delta_norm,
-                cache,
-                state=self._graph_state(),
-            )
-            if timer is not None:
-                timer.lap("vision")
-                timer.lap("hash+lookup")
-                timer.lap("router")
-        # lines 6-11: request when p_cache >= tau_cache (tau_cache = 1.0 disables reuse); a hit
-        # reuses the cached z
+        # lines 1-9: vision and instruction tokens, the cache key and lookup, the gates
+        front = self.front(pixels, task_id, prev_action, step_count, delta_norm, cache)
+        # lines 6-11: request when p_cache >= tau_cache; a hit reuses the cached z
+        request, hit = self.decide(front)
+        # lines 12-16 on the samples without a hit only (a sub-batch)
+        miss = (~hit).nonzero().reshape(-1)
+        ran = self.run_misses(front, proprio, miss, ddim_steps)
+        if ran.fused:
+            self._lap("gated blocks")
+        # the hits' z from the cache: nothing of theirs ran
+        ran = self.scatter_hits(ran, front.look, hit, miss)
+        self._lap("scatter")
+        # line 21: the DiT head on every sample's z (hit_chunk "stored": on the misses only)
+        chunk = self._head(ran.z, front.look, hit, miss, ran.flops, generator, ddim_steps)
+        self._lap("head")
+        # lines 17-18: write z (and its chunk) where requested and missed (LRU)
+        new_cache = self.write_back_step(cache, front.look, ran.z, request, hit, chunk)
+        self._lap("write_back")
+        out = self.step_record(front, ran, request, hit, chunk, new_cache)
+        self._lap("output")
+        return out
+
+    def _lap(self, *stages: str) -> None:
+        """End the named stages of the step on the timer (when one is set)."""
+        if self.timer is not None:
+            for stage in stages:
+                self.timer.lap(stage)
+
+    def front(
+        self,
+        pixels: torch.Tensor,
+        task_id: torch.Tensor,
+        prev_action: torch.Tensor,
+        step_count: torch.Tensor,
+        delta_norm: torch.Tensor,
+        cache: CacheState | None,
+    ) -> StepFront:
+        """Lines 1-9: ``V = f_vis(x)``, the instruction tokens, the cache key and ``C.Get`` (the
+        probe is in the cue), the method's gates; one compiled graph on the compiled path."""
+        t, b = self.teacher, pixels.shape[0]
+        fast = t.active_compiled()
+        if fast is not None:
+            t.check_task_ids(task_id)
+            state = self._graph_state()
+            args = (pixels, task_id, prev_action, step_count, delta_norm, cache)
+            out = fast.call("front", _front, b, self, *args, state=state)
+            self._lap("vision", "hash+lookup", "router")
+            return StepFront(*out, fast)
+        V = t.encode_vision(pixels)
+        E, text_mask = t.embed_text(task_id)
+        self._lap("vision")
+        look = None
+        if "cache" in self.axes:
+            look = self.lookup(V, self.source.key_norm(delta_norm), cache)
+        self._lap("hash+lookup")
+        gates = self.gates(V, E, text_mask, prev_action, step_count, delta_norm, look, cache)
+        self._lap("router")
+        return StepFront(V, E, text_mask, look, gates, None)
+
+    def decide(self, front: StepFront) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lines 6-11: the reuse request ``p_cache >= tau_cache`` (``tau_cache = 1.0`` disables
+        reuse) and the hits (requested and found), bool ``[B]`` each."""
+        b, dev = front.V.shape[0], front.V.device
         request = torch.zeros(b, dtype=torch.bool, device=dev)
         hit = torch.zeros(b, dtype=torch.bool, device=dev)
-        if look is not None and self.routing.tau_cache < 1.0:
-            request = gates.p_cache.reshape(-1) >= self.routing.tau_cache
-            hit = look.hit & request
-        # lines 12-16, for the samples without a hit only: TopKMask, BinGate, the compacted
-        # layer-gated backbone
-        token_scores = None if gates is None else gates.token_scores
-        token_mask = torch.ones(b, n_v, dtype=torch.bool, device=dev)
-        layer_mask = torch.ones(b, L, dtype=torch.bool, device=dev)
-        z = torch.zeros(b, cfg.d_model, device=dev, dtype=V.dtype)
-        miss = (~hit).nonzero().reshape(-1)
-        # the token budget gate: the missed samples that keep every vision token
-        full = None
-        keep = self.routing.keep_ratio
-        on = gates is not None and gates.p_full is not None and self.routing.tau_full < 1.0
-        if on and "tokens" in axes:  # (tau_full 1.0: off, and no host synchronisation)
-            full = token_budget_gate(gates.p_full[miss], self.routing.tau_full)
-        fused = fast is not None and self._fusable(token_scores)
-        if fused and full is not None and miss.numel():
+        if front.look is not None and self.routing.tau_cache < 1.0:
+            request = front.gates.p_cache.reshape(-1) >= self.routing.tau_cache
+            hit = front.look.hit & request
+        return request, hit
+
+    def _budget(self, front: StepFront, miss: torch.Tensor) -> torch.Tensor | None:
+        """The token budget gate: bool ``[M]``, the missed samples that keep every vision token
+        (None when the gate is off: ``tau_full`` 1.0, and no host synchronisation)."""
+        g = front.gates
+        on = g is not None and g.p_full is not None and self.routing.tau_full < 1.0
+        if on and "tokens" in self.axes:
+            return token_budget_gate(g.p_full[miss], self.routing.tau_full)
+        return None
+
+    def run_misses(
+        self, front: StepFront, proprio: torch.Tensor, miss: torch.Tensor, ddim_steps: int | None
+    ) -> MissRun:
+        """Lines 12-16 for the samples ``miss`` ``[M]`` that run the backbone: ``TopKMask``,
+        ``BinGate``, ``Compact``, ``RoPEAlign`` and the compacted layer-gated backbone, fused into
+        one compiled graph where it can be (:meth:`_fused_misses`), per block otherwise
+        (:meth:`_eager_misses`). Returns the batch's ``z``, FLOPs and masks with the misses'
+        written (the hits' rows still zero / all kept)."""
+        cfg, V = self.config, front.V
+        b, dev = V.shape[0], V.device
+        scores = None if front.gates is None else front.gates.token_scores
+        base = MissRun(
+            z=torch.zeros(b, cfg.d_model, device=dev, dtype=V.dtype),
+            flops=torch.full((b,), self._fixed_flops(ddim_steps), device=dev, dtype=torch.float64),
+            token_mask=torch.ones(b, cfg.n_vision, dtype=torch.bool, device=dev),
+            layer_mask=torch.ones(b, cfg.n_layers, dtype=torch.bool, device=dev),
+            token_scores=scores,
+            fused=False,
+        )
+        if not miss.numel():
+            return base
+        full = self._budget(front, miss)
+        keep = self.routing.keep
+        fused = front.fast is not None and self._fusable(scores)
+        if fused and full is not None:
             n_full = int(full.sum())
             if n_full == miss.numel():
                 keep = 1.0
             elif n_full:
                 fused = False  # different counts per sample: the per-block path pads them
-        if miss.numel() and fused:  # lines 12-16 as one compiled graph (see _fused_backbone)
-            m = miss.numel()
-            lmask = None
-            if "layers" in axes:
-                probs = gates.layer_probs
-                lmask = source.layer_mask(self, None if probs is None else probs[miss], m)
-            if timer is not None:
-                timer.lap("masks")
-                timer.lap("compaction")  # TopKMask and Compact run inside the fused graph
-            sub = (lambda x: x) if m == b else (lambda x: x[miss])  # no copy when all miss
-            out = self._fused_backbone(
-                fast,
-                sub(V),
-                sub(E),
-                None if text_mask is None else sub(text_mask),
-                sub(proprio),
-                sub(token_scores),
-                lmask,
-                keep,
-            )
-            if out is None:
-                fused = False
+        if fused:
+            out = self._fused_misses(front, proprio, miss, keep, base)
+            if out is not None:
+                return out
+        return self._eager_misses(front, proprio, miss, full, base)
+
+    def _write_rows(self, base: MissRun, miss: torch.Tensor, **rows: Any) -> MissRun:
+        """``base`` with the misses' rows replaced (the whole tensors when every sample
+        missed: no masked writes); a None row leaves the base as it is."""
+        b = base.z.shape[0]
+        out = base._asdict()
+        for name, value in rows.items():
+            if value is None:
+                continue
+            if name == "flops":
+                value = base.flops + value.to(base.flops.dtype) if miss.numel() == b else value
+            if miss.numel() == b:
+                out[name] = value.to(base.z.dtype) if name == "z" else value
+            elif name == "flops":
+                out[name] = base.flops.clone()
+                out[name][miss] += value.to(base.flops.dtype)
             else:
-                z_m, tmask, flops_m = out
-                if m == b:
-                    z, token_mask = z_m.to(z.dtype), tmask
-                    flops += flops_m
-                    layer_mask = layer_mask if lmask is None else lmask
-                else:
-                    z[miss], token_mask[miss] = z_m.to(z.dtype), tmask
-                    flops[miss] += flops_m
-                    if lmask is not None:
-                        layer_mask[miss] = lmask
-                if timer is not None:
-                    timer.lap("gated blocks")
-        if miss.numel() and not fused:
-            tmask = lmask = None
-            if "tokens" in axes:
-                tmask = source.token_mask(
-                    self, None if token_scores is None else token_scores[miss]
-                )
-                if full is not None and tmask is not None:
-                    tmask = tmask | full[:, None]
-            if "layers" in axes:
-                probs = gates.layer_probs
-                lmask = source.layer_mask(
-                    self, None if probs is None else probs[miss], miss.numel()
-                )
-            mm = None if text_mask is None else text_mask[miss]
-            if timer is not None:
-                timer.lap("masks")
-            out = source.backbone(self, V[miss], E[miss], mm, proprio[miss], tmask, lmask)
-            if out.token_mask is not None:
-                tmask = out.token_mask
-                token_scores = torch.ones(b, n_v, device=dev, dtype=out.token_scores.dtype)
-                token_scores[miss] = out.token_scores
-            if miss.numel() == b:  # no hit: the sub-batch is the batch
-                z = out.z.to(z.dtype)
-                flops += out.flops.to(flops.dtype)
-                token_mask = token_mask if tmask is None else tmask
-                layer_mask = layer_mask if lmask is None else lmask
-            else:
-                z[miss] = out.z
-                flops[miss] += out.flops.to(flops.dtype)
-                if tmask is not None:
-                    token_mask[miss] = tmask
-                if lmask is not None:
-                    layer_mask[miss] = lmask
+                out[name] = out[name].clone() if name == "token_scores" else out[name]
+                out[name][miss] = value.to(out[name].dtype) if name == "z" else value
+        return MissRun(**out)
+
+    def _fused_misses(
+        self, front: StepFront, proprio: torch.Tensor, miss: torch.Tensor, keep, base: MissRun
+    ) -> MissRun | None:
+        """Lines 12-16 as one compiled graph (:meth:`_fused_backbone`); None when this step's
+        layer set is not fused (the per-block path runs it then)."""
+        m, b = miss.numel(), front.V.shape[0]
+        lmask = None
+        if "layers" in self.axes:
+            probs = front.gates.layer_probs
+            lmask = self.source.layer_mask(self, None if probs is None else probs[miss], m)
+        self._lap("masks", "compaction")  # TopKMask and Compact run inside the fused graph
+        sub = (lambda x: x) if m == b else (lambda x: x[miss])  # no copy when all miss
+        text_mask = None if front.text_mask is None else sub(front.text_mask)
+        scores = sub(front.gates.token_scores)
+        args = (sub(front.V), sub(front.E), text_mask, sub(proprio), scores, lmask, keep)
+        out = self._fused_backbone(front.fast, *args)
+        if out is None:
+            return None
+        z_m, tmask, flops_m = out
+        run = self._write_rows(base, miss, z=z_m, flops=flops_m, token_mask=tmask)
+        return self._write_rows(run, miss, layer_mask=lmask)._replace(fused=True)
+
+    def _eager_misses(
+        self,
+        front: StepFront,
+        proprio: torch.Tensor,
+        miss: torch.Tensor,
+        full: torch.Tensor | None,
+        base: MissRun,
+    ) -> MissRun:
+        """Lines 12-16 per block: the method's masks for the misses, then its backbone (the
+        compacted layer-gated one, or FastV's, which chooses the tokens inside it)."""
+        g, source, b = front.gates, self.source, front.V.shape[0]
+        tmask = lmask = None
+        if "tokens" in self.axes:
+            scores = None if base.token_scores is None else base.token_scores[miss]
+            tmask = source.token_mask(self, scores)
+            if full is not None and tmask is not None:
+                tmask = tmask | full[:, None]
+        if "layers" in self.axes:
+            probs = g.layer_probs
+            lmask = source.layer_mask(self, None if probs is None else probs[miss], miss.numel())
+        mm = None if front.text_mask is None else front.text_mask[miss]
+        self._lap("masks")
+        out = source.backbone(self, front.V[miss], front.E[miss], mm, proprio[miss], tmask, lmask)
+        scores = base.token_scores
+        if out.token_mask is not None:
+            tmask = out.token_mask
+            scores = torch.ones(b, self.config.n_vision, device=front.V.device)
+            scores = scores.to(out.token_scores.dtype)
+        run = self._write_rows(base._replace(token_scores=scores), miss, z=out.z, flops=out.flops)
+        rows = {"token_mask": tmask, "layer_mask": lmask}
+        if out.token_mask is not None:
+            rows["token_scores"] = out.token_scores
+        return self._write_rows(run, miss, **rows)
+
+    def scatter_hits(
+        self, ran: MissRun, look: CacheLookup | None, hit: torch.Tensor, miss: torch.Tensor
+    ) -> MissRun:
+        """The hits' rows: the cached ``z``, nothing kept or run, and no proprio token built."""
+        b, cfg = hit.shape[0], self.config
         if not miss.numel():  # every sample hit: no masked writes
-            z = look.z.to(z.dtype)
-            flops -= proprio_token_flops(cfg)  # the proprio token was not built
-            token_mask = torch.zeros_like(token_mask)
-            layer_mask = torch.zeros_like(layer_mask)
-        elif miss.numel() < b:
-            z[hit] = look.z[hit].to(z.dtype)
-            flops[hit] -= proprio_token_flops(cfg)
-            token_mask[hit] = False
-            layer_mask[hit] = False
-        if timer is not None:
-            timer.lap("scatter")
-        # line 21: the DiT head on every sample's z (hit_chunk "stored": on the misses only)
-        chunk = self._head(z, look, hit, miss, flops, generator, ddim_steps)
-        if timer is not None:
-            timer.lap("head")
-        # lines 17-18: write z (and its chunk) where requested and missed (LRU)
-        new_cache = None
-        if look is not None and fast is not None:  # the same, as one compiled graph
-            new_cache = fast.call(
-                "write_back",
-                _write_back,
-                b,
-                self,
-                cache,
-                look,
-                z,
-                request,
-                hit,
-                chunk,
-                state=self._graph_state(),
+            return ran._replace(
+                z=look.z.to(ran.z.dtype),
+                flops=ran.flops - proprio_token_flops(cfg),
+                token_mask=torch.zeros_like(ran.token_mask),
+                layer_mask=torch.zeros_like(ran.layer_mask),
             )
-        elif look is not None:
-            new_cache = self.write_back(cache, look, z, request, hit, chunk)
-        if timer is not None:
-            timer.lap("write_back")
-        p_cache = None if gates is None else gates.p_cache
-        layer_probs = None if gates is None else gates.layer_probs
-        ones = torch.ones
-        out = RoutedStep(
+        if miss.numel() < b:
+            ran.z[hit] = look.z[hit].to(ran.z.dtype)
+            ran.flops[hit] -= proprio_token_flops(cfg)
+            ran.token_mask[hit] = False
+            ran.layer_mask[hit] = False
+        return ran
+
+    def write_back_step(
+        self,
+        cache: CacheState | None,
+        look: CacheLookup | None,
+        z: torch.Tensor,
+        request: torch.Tensor,
+        hit: torch.Tensor,
+        chunk: torch.Tensor,
+    ) -> CacheState | None:
+        """Lines 17-18 (:meth:`write_back`; one compiled graph on the compiled path), None when
+        the cache axis is off."""
+        if look is None:
+            return None
+        fast = self.teacher.active_compiled()
+        if fast is None:
+            return self.write_back(cache, look, z, request, hit, chunk)
+        args = (cache, look, z, request, hit, chunk)
+        return fast.call(
+            "write_back", _write_back, z.shape[0], self, *args, state=self._graph_state()
+        )
+
+    def step_record(
+        self,
+        front: StepFront,
+        ran: MissRun,
+        request: torch.Tensor,
+        hit: torch.Tensor,
+        chunk: torch.Tensor,
+        cache: CacheState | None,
+    ) -> RoutedStep:
+        """The step's :class:`RoutedStep` (the gates a method does not have as their neutral
+        values: ``p_cache`` 0, every token and layer scored 1)."""
+        g, look, cfg = front.gates, front.look, self.config
+        b, dev = chunk.shape[0], chunk.device
+        p_cache = None if g is None else g.p_cache
+        layer_probs = None if g is None else g.layer_probs
+        scores = ran.token_scores
+        return RoutedStep(
             chunk=chunk,
-            z=z,
+            z=ran.z,
             p_cache=p_cache if p_cache is not None else torch.zeros(b, 1, device=dev),
-            token_scores=token_scores if token_scores is not None else ones(b, n_v, device=dev),
-            layer_probs=layer_probs if layer_probs is not None else ones(b, L, device=dev),
+            token_scores=scores if scores is not None else torch.ones(b, cfg.n_vision, device=dev),
+            layer_probs=layer_probs
+            if layer_probs is not None
+            else torch.ones(b, cfg.n_layers, device=dev),
             request=request[:, None],
             hit=hit[:, None],
-            token_mask=token_mask,
-            layer_mask=layer_mask,
-            flops=flops[:, None].float(),
-            cache=new_cache,
-            cue=None if gates is None else gates.cue,
+            token_mask=ran.token_mask,
+            layer_mask=ran.layer_mask,
+            flops=ran.flops[:, None].float(),
+            cache=cache,
+            cue=None if g is None else g.cue,
             available=None if look is None else look.hit[:, None],
             cached_z=None if look is None else look.z,
-            p_full=None if gates is None else gates.p_full,
+            p_full=None if g is None else g.p_full,
         )
-        if timer is not None:
-            timer.lap("output")
-        return out
 
     def _chunk_stride(
         self,
@@ -781,7 +843,7 @@ class RoutedVLA(nn.Module):
         keep: float | int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """Lines 12-16 for the samples that run the backbone, through one compiled graph per
-        sub-batch bucket, kept count (``keep``: the routing's ``keep_ratio`` when None),
+        sub-batch bucket, kept count (``keep``: the routing's ``keep`` when None),
         instruction length and set of executed layers (:func:`_fused_z`). Returns ``z``, the
         keep mask and the backbone FLOPs, or None when the samples execute different layer
         sets, or a set beyond the first
@@ -816,7 +878,7 @@ class RoutedVLA(nn.Module):
             if bool(text_mask.all()):
                 text_mask = None
         tail = tail.expand(V.shape[0], -1)
-        keep = self.routing.keep_ratio if keep is None else keep
+        keep = self.routing.keep if keep is None else keep
         z, mask, n_tok = fast.call(
             ("fused", layers, keep),
             _fused_z,
@@ -832,7 +894,7 @@ class RoutedVLA(nn.Module):
             keep,
             state=self._graph_state(),
         )
-        return z, mask, gated_backbone_flops(self.config, n_tok, len(layers))
+        return z, mask, self.teacher.backbone_flops(n_tok, len(layers))
 
     def gates(
         self,
@@ -940,8 +1002,8 @@ def _front(
     """Lines 1-9 of a step as one function (what the compiled path runs as one graph): vision
     and instruction tokens, the cache key and lookup, the gates."""
     t = routed.teacher
-    V = t.vision.forward_matmul(pixels)
-    E, text_mask = t.text.lookup(task_id)
+    V = t.encode_vision(pixels, traced=True)
+    E, text_mask = t.embed_text(task_id, checked=False)
     look = None
     if "cache" in routed.axes:
         look = routed.lookup(V, routed.source.key_norm(delta_norm), cache)
@@ -982,16 +1044,16 @@ def _fused_z(
     no slot that every sample pads (``assemble``'s trimming, done by the caller), or is None;
     ``tail_positions`` ``[B, n_text + 2]`` are the RoPE positions of the text, proprio and
     cognition tokens (eq. rope_text, with the trimmed slots' positions removed); ``keep`` the
-    kept share or count (None: the routing's ``keep_ratio``; 1.0 on the steps the token budget
+    kept share or count (None: the routing's ``keep``; 1.0 on the steps the token budget
     gate gives every token). Returns ``z``, the keep mask ``[B, N_v]`` and the tokens in the
     sequence ``[B]``."""
     t, cfg = routed.teacher, routed.config
     b, n_v, d = V.shape
-    keep = routed.routing.keep_ratio if keep is None else keep
+    keep = routed.routing.keep if keep is None else keep
     kept, index, mask = compact_topk(V, token_scores, keep)
     k = index.shape[1]
     positions = torch.cat((index + 1, tail_positions), dim=1)  # eqs. rope_patch, rope_text
-    tokens = torch.cat((kept, E, t.embed_proprio(proprio), t.cognition.expand(b, 1, d)), dim=1)
+    tokens = torch.cat((kept, E, t.embed_proprio(proprio), t.readout_token(b)), dim=1)
     kpm = None
     if text_mask is not None:
         ones = text_mask.new_ones(b, k)
@@ -1001,11 +1063,5 @@ def _fused_z(
         sizes = _cell_sizes(mask, cfg.grid).gather(1, index).to(tokens.dtype)
         bias = torch.cat((cell_key_bias(sizes), tokens.new_zeros(b, tokens.shape[1] - k)), dim=1)
         attn_mask = bias if kpm is None else bias.masked_fill(~kpm, float("-inf"))
-    angles = t.backbone.rope(positions, tokens.dtype)
-    h = tokens
-    blocks = t.backbone.blocks
-    for layer in layers:
-        h = blocks[layer](h, angles, attn_mask)
-    z = t.backbone.ln_f(h[:, -1])
-    n_tok = torch.full((b,), tokens.shape[1], device=V.device) if kpm is None else kpm.sum(-1)
-    return z, mask, n_tok
+    run = run_backbone(t.backbone, tokens, positions, kpm, layers=layers, attn_mask=attn_mask)
+    return run.z, mask, run.n_tokens

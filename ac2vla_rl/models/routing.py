@@ -244,10 +244,9 @@ class RoutingConfig:
                 f"a float in (0, 1] (keep_ratio=1.0 keeps all); for a number of tokens use "
                 f"keep_count={k}"
             )
-            if k < 1:
+            if k <= 1:  # keep_ratio=1 (one token) against 1.0 (all): refused, not guessed
                 raise ValueError(message)
-            # an int count is read as a count until the routed step reads ``keep`` and the
-            # behaviour fixture's count case reads keep_count; then this raises ValueError
+            # an int count above 1 is unambiguous: still read as a count, and deprecated
             warnings.warn(message, FutureWarning, stacklevel=3)
         elif not 0.0 < k <= 1.0:
             raise ValueError(f"keep_ratio must be a ratio in (0, 1] or an int count, got {k}")

@@ -28,8 +28,9 @@ from ac2vla_rl.models.backbone import Backbone
 from ac2vla_rl.models.compaction import cell_key_bias, cell_sizes, compact, rope_align, topk_mask
 from ac2vla_rl.models.compiled import CompiledVLA
 from ac2vla_rl.models.config import VLAConfig
-from ac2vla_rl.models.layer_skip import run_gated_blocks
+from ac2vla_rl.models.executor import run_backbone
 from ac2vla_rl.models.rope import default_positions
+from ac2vla_rl.models.routable import RoutableBackbone
 from ac2vla_rl.models.text import TextEmbedder
 from ac2vla_rl.models.vision import VisionEncoder
 
@@ -141,6 +142,12 @@ class DenseVLA(nn.Module):
     Keyword Args:
         embed_text: run the frozen text encoder now; ``False`` leaves a zero instruction table
             to be filled by ``load_state_dict`` (loading a checkpoint needs no text model).
+        backbone: the transformer, any
+            :class:`~ac2vla_rl.models.routable.RoutableBackbone` of width ``config.d_model``
+            and depth ``config.n_layers`` (our :class:`~ac2vla_rl.models.backbone.Backbone` when
+            None; :class:`~ac2vla_rl.models.hf_llama.LlamaBackbone` wraps a Hugging Face Llama).
+
+    It implements :class:`~ac2vla_rl.models.routable.RoutableVLA`, the interface routing uses.
 
     Buffers ``proprio_mean``/``proprio_std`` normalise ``proprio`` (set them from the training
     data with :meth:`set_proprio_stats`; they are saved with the weights).
@@ -163,6 +170,7 @@ class DenseVLA(nn.Module):
         instructions: Sequence[str] | None = None,
         *,
         embed_text: bool = True,
+        backbone: RoutableBackbone | None = None,
     ):
         super().__init__()
         config = VLAConfig() if config is None else config
@@ -174,7 +182,11 @@ class DenseVLA(nn.Module):
         self.text = TextEmbedder(config, instructions if embed_text else None)
         self.proprio_proj = nn.Linear(config.proprio_dim, d)
         self.cognition = nn.Parameter(torch.randn(d) * 0.02)
-        self.backbone = Backbone(config)
+        if backbone is not None and backbone.n_layers != config.n_layers:
+            raise ValueError(
+                f"the backbone has {backbone.n_layers} blocks; config.n_layers is {config.n_layers}"
+            )
+        self.backbone = Backbone(config) if backbone is None else backbone
         self.head = DiffusionActionHead(config)
         self.register_buffer("proprio_mean", torch.zeros(config.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(config.proprio_dim))
@@ -223,6 +235,19 @@ class DenseVLA(nn.Module):
             return None
         return self._compiled
 
+    def active_compiled(self) -> CompiledVLA | None:
+        """The compiled stages when they apply to this call (compiled, gradients off), None
+        otherwise: the routed step runs its own compiled graphs through them."""
+        return self._fast()
+
+    def check_task_ids(self, task_id: torch.Tensor) -> None:
+        """Raise ``ValueError`` for task ids outside the instruction table."""
+        self.text.check_ids(task_id)
+
+    def instruction_lengths(self, task_id: torch.Tensor) -> torch.Tensor:
+        """The unpadded instruction tokens of each sample's task ``[B]``."""
+        return self.text.mask[task_id.reshape(-1)].sum(-1)
+
     def inference_blocks(self) -> Sequence[Callable[..., torch.Tensor]]:
         """The backbone's blocks as callables ``block(h, angles, mask)``: the compiled ones
         when :meth:`compile_inference` applies to this call, the modules otherwise."""
@@ -236,14 +261,35 @@ class DenseVLA(nn.Module):
         self.proprio_mean.copy_(mean.reshape(-1))
         self.proprio_std.copy_(std.reshape(-1).clamp_min(eps))
 
-    def encode_vision(self, pixels: torch.Tensor) -> torch.Tensor:
-        """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``V`` ``[B, N_v, d]``."""
+    def encode_vision(self, pixels: torch.Tensor, *, traced: bool = False) -> torch.Tensor:
+        """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``V`` ``[B, N_v, d]`` (``traced``:
+        the patch embedding as one matrix product, the form compiled graphs trace)."""
+        if traced:
+            return self.vision.forward_matmul(pixels)
         fast = self._fast()
         return self.vision(pixels) if fast is None else fast.vision(pixels)
 
-    def embed_text(self, task_id: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``task_id`` ``[B, 1]`` (or ``[B]``) -> ``(E [B, T_max, d], mask [B, T_max] bool)``."""
-        return self.text(task_id)
+    def embed_text(
+        self, task_id: torch.Tensor, *, checked: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``task_id`` ``[B, 1]`` (or ``[B]``) -> ``(E [B, T_max, d], mask [B, T_max] bool)``
+        (``checked=False``: the ids were validated already, no host synchronisation)."""
+        return self.text(task_id) if checked else self.text.lookup(task_id)
+
+    def vision_center(self) -> torch.Tensor:
+        """The constant part of the pooled vision feature ``v_bar`` ``[d]``: the mean of the
+        position embeddings plus the patch bias."""
+        return self.vision.position_embeddings().mean(0) + self.vision.patch.bias
+
+    def readout_token(self, batch: int) -> torch.Tensor:
+        """The learned cognition token ``[batch, 1, d]`` (the sequence's last token)."""
+        return self.cognition.expand(batch, 1, self.config.d_model)
+
+    def backbone_flops(self, n_tokens: torch.Tensor, layers_run: Any) -> torch.Tensor:
+        """The compacted, layer-gated backbone's FLOPs per sample (float64 ``[B]``):
+        ``layers_run`` blocks (``[B]`` or an int) on ``n_tokens`` ``[B]`` tokens each, from the
+        backbone's cost model."""
+        return self.backbone.block_flops(n_tokens) * layers_run
 
     def embed_proprio(self, proprio: torch.Tensor) -> torch.Tensor:
         """``proprio`` ``[B, P]`` -> the proprio token ``[B, 1, d]`` (normalised, projected)."""
@@ -269,9 +315,7 @@ class DenseVLA(nn.Module):
         n_t = E.shape[1]
         if positions is None:
             positions = default_positions(n_v, n_t, device=V.device)
-        tokens = torch.cat(
-            (V, E, self.embed_proprio(proprio), self.cognition.expand(b, 1, d)), dim=1
-        )
+        tokens = torch.cat((V, E, self.embed_proprio(proprio), self.readout_token(b)), dim=1)
         if mask is None or bool(mask.all()):
             return tokens, positions, None
         used = mask.any(0)
@@ -301,13 +345,7 @@ class DenseVLA(nn.Module):
     ) -> torch.Tensor:
         """Run the backbone on ``[V, E, proprio, cognition]``; returns ``z_t`` ``[B, d]``."""
         tokens, positions, kpm = self.assemble(V, E, mask, proprio, positions)
-        if self._fast() is None:
-            return self.backbone(tokens, positions, kpm)[:, -1]
-        angles = self.backbone.rope(positions, tokens.dtype)
-        h = tokens
-        for block in self.inference_blocks():
-            h = block(h, angles, kpm)
-        return self.backbone.ln_f(h[:, -1])
+        return run_backbone(self.backbone, tokens, positions, kpm, blocks=self.inference_blocks()).z
 
     def compacted_z(
         self,
@@ -374,19 +412,17 @@ class DenseVLA(nn.Module):
         ``positions`` and key-padding mask ``kpm``; ``attn_mask`` replaces ``kpm`` in the
         attention when given, e.g. with a bias) and the final norm: ``z`` ``[B, d]`` and the
         tokens in each sample's sequence ``[B]``."""
-        angles = self.backbone.rope(positions, tokens.dtype)
-        if timer is not None:
-            timer.lap("compaction")
-        blocks = self.backbone.blocks if blocks is None else blocks
-        mask = kpm if attn_mask is None else attn_mask
-        h = run_gated_blocks(blocks, tokens, angles, mask, layer_mask)
-        n_tok = torch.full((tokens.shape[0],), tokens.shape[1], device=tokens.device)
-        if kpm is not None:
-            n_tok = kpm.sum(-1)
-        z = self.backbone.ln_f(h[:, -1])
-        if timer is not None:
-            timer.lap("gated blocks")
-        return z, n_tok
+        run = run_backbone(
+            self.backbone,
+            tokens,
+            positions,
+            kpm,
+            layers=layer_mask,
+            attn_mask=attn_mask,
+            blocks=blocks,
+            timer=timer,
+        )
+        return run.z, run.n_tokens
 
     def forward_z(
         self, pixels: torch.Tensor, proprio: torch.Tensor, task_id: torch.Tensor
@@ -469,40 +505,56 @@ class DenseVLA(nn.Module):
         if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
-            V = self.encode_vision(batch["pixels"])
-            E, mask = self.embed_text(batch["task_id"])
-            proprio = batch["proprio"]
-            parts = []
-            if n_drop:
-                keep = self._token_keep(n_drop, token_keep, token_keep_draw, generator)
-                token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
-                sub = mask[:n_drop] if mask is not None else None
-                z_drop, _ = self.compacted_z(
-                    V[:n_drop],
-                    E[:n_drop],
-                    sub,
-                    proprio[:n_drop],
-                    token_mask,
-                    None if layer_mask is None else layer_mask[:n_drop],
-                    cells=cells,
-                )
-                parts.append(z_drop)
-            if n_drop < b:
-                rest = mask[n_drop:] if mask is not None else None
-                if layer_mask is None:
-                    parts.append(
-                        self.backbone_forward(V[n_drop:], E[n_drop:], rest, proprio[n_drop:])
-                    )
-                else:
-                    tokens, positions, kpm = self.assemble(
-                        V[n_drop:], E[n_drop:], rest, proprio[n_drop:]
-                    )
-                    z_rest, _ = self.gated_z(tokens, positions, kpm, layer_mask[n_drop:])
-                    parts.append(z_rest)
-            z = torch.cat(parts)
+            draw = (token_keep, token_keep_draw, cells)
+            z = self._regularised_z(batch, n_drop, draw, layer_mask, generator)
         target = batch["action_chunk"].to(z.dtype)
         reps = self.config.head_repeats if repeats is None else repeats
         return self.head.loss(z, target, generator=generator, repeats=reps)
+
+    def _regularised_z(
+        self,
+        batch: Mapping[str, Any],
+        n_drop: int,
+        draw: tuple[tuple[float, float], str, bool],
+        layer_mask: torch.Tensor | None,
+        generator: torch.Generator | None,
+    ) -> torch.Tensor:
+        """:meth:`loss`'s ``z`` under its regularisers: the first ``n_drop`` samples on a
+        random share of their vision tokens (``draw`` = ``(token_keep, token_keep_draw,
+        cells)``, :meth:`compacted_z`), every sample under its stochastic-depth
+        ``layer_mask`` (:meth:`gated_z`; None: every layer)."""
+        token_keep, token_keep_draw, cells = draw
+        b = batch["pixels"].shape[0]
+        V = self.encode_vision(batch["pixels"])
+        E, mask = self.embed_text(batch["task_id"])
+        proprio = batch["proprio"]
+        parts = []
+        if n_drop:
+            keep = self._token_keep(n_drop, token_keep, token_keep_draw, generator)
+            token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
+            sub = mask[:n_drop] if mask is not None else None
+            z_drop, _ = self.compacted_z(
+                V[:n_drop],
+                E[:n_drop],
+                sub,
+                proprio[:n_drop],
+                token_mask,
+                None if layer_mask is None else layer_mask[:n_drop],
+                cells=cells,
+            )
+            parts.append(z_drop)
+        if n_drop < b:
+            rest = mask[n_drop:] if mask is not None else None
+            if layer_mask is None:
+                parts.append(self.backbone_forward(V[n_drop:], E[n_drop:], rest, proprio[n_drop:]))
+            else:
+                tokens, positions, kpm = self.assemble(
+                    V[n_drop:], E[n_drop:], rest, proprio[n_drop:]
+                )
+                z_rest, _ = self.gated_z(tokens, positions, kpm, layer_mask[n_drop:])
+                parts.append(z_rest)
+        z = torch.cat(parts)
+        return z
 
     @staticmethod
     def _token_keep(
