@@ -16,7 +16,12 @@
   operators of Algorithm 1;
 - :mod:`~ac2vla_rl.models.methods`: the routing methods' gates (AC², visual-only, FastV-style,
   visual-similarity cache, static layer drop);
-- :mod:`~ac2vla_rl.models.routed`: :class:`RoutedVLA`, Algorithm 1 over the frozen teacher.
+- :mod:`~ac2vla_rl.models.routed`: :class:`RoutedVLA`, Algorithm 1 over the frozen teacher;
+- :mod:`~ac2vla_rl.models.routable`: :class:`RoutableVLA`, :class:`RoutableBackbone`, the seam
+  routing uses (``docs/bring-your-own-backbone.md``);
+- :mod:`~ac2vla_rl.models.executor`: :func:`run_backbone`, the one place a backbone runs;
+- :mod:`~ac2vla_rl.models.hf_llama` (the ``[hf]`` extra, not imported here): a Hugging Face
+  Llama as the backbone.
 
 Examples:
     >>> from ac2vla_rl.models import DenseVLA, VLAConfig, dense_step_flops
@@ -30,6 +35,7 @@ from ac2vla_rl.models.action_head import DiffusionActionHead, DiT
 from ac2vla_rl.models.backbone import Backbone, Block
 from ac2vla_rl.models.config import VLAConfig
 from ac2vla_rl.models.ensemble import AdaptiveEnsembler
+from ac2vla_rl.models.executor import run_backbone
 from ac2vla_rl.models.flops import (
     backbone_flops,
     dense_step_flops,
@@ -38,6 +44,7 @@ from ac2vla_rl.models.flops import (
     vision_flops,
 )
 from ac2vla_rl.models.rope import RopeAngles, apply_rope, default_positions, rope_angles
+from ac2vla_rl.models.routable import RoutableBackbone, RoutableVLA, check_routable
 from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.routing import RoutingConfig
 from ac2vla_rl.models.text import TextEmbedder, embed_instructions
@@ -57,6 +64,8 @@ __all__ = [
     "DiT",
     "DiffusionActionHead",
     "RopeAngles",
+    "RoutableBackbone",
+    "RoutableVLA",
     "RoutedVLA",
     "RoutingConfig",
     "TextEmbedder",
@@ -64,6 +73,7 @@ __all__ = [
     "VisionEncoder",
     "apply_rope",
     "backbone_flops",
+    "check_routable",
     "check_token_drop",
     "default_positions",
     "dense_step_flops",
@@ -73,5 +83,6 @@ __all__ = [
     "random_token_mask",
     "registered_instructions",
     "rope_angles",
+    "run_backbone",
     "vision_flops",
 ]
