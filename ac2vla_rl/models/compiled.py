@@ -109,8 +109,12 @@ def _global_state() -> tuple:
 
 # Module-level functions, so that every block (and every CompiledVLA) shares one code object and
 # dynamo's cache: a graph per input signature, not per module instance.
-def _vision(vision: nn.Module, pixels: torch.Tensor) -> torch.Tensor:
-    return vision.forward_matmul(pixels)
+def _dtype_device(t: torch.Tensor) -> tuple[torch.dtype, torch.device]:
+    return t.dtype, t.device
+
+
+def _vision(vla: RoutableVLA, pixels: torch.Tensor) -> torch.Tensor:
+    return vla.encode_vision(pixels, traced=True)
 
 
 def _block(
@@ -175,7 +179,7 @@ class CompiledVLA:
         if not buckets or any(b < 1 for b in buckets) or list(buckets) != sorted(set(buckets)):
             raise ValueError(f"buckets must be increasing positive sizes, got {buckets}")
         self.vla = vla
-        self.device_type = vla.cognition.device.type
+        self.device_type = vla.readout_token(1).device.type
         if mode is None:
             cuda = self.device_type == "cuda" and backend == "inductor"
             mode = "reduce-overhead" if cuda else "default"
@@ -226,7 +230,7 @@ class CompiledVLA:
             ),
             extra,
             state,
-            (vla.training, vla.cognition.dtype, vla.cognition.device),
+            (vla.training, *_dtype_device(vla.readout_token(1))),
             _global_state(),
         )
         if sig in self.graphs:
@@ -259,7 +263,7 @@ class CompiledVLA:
         n = pixels.shape[0]
         px = pad_batch(pixels, batch_bucket(n, self.buckets))
         seen = self._note("vision", px)
-        return self._out(self._run(seen, self._vision, self.vla.vision, px), n)
+        return self._out(self._run(seen, self._vision, self.vla, px), n)
 
     def block(
         self,

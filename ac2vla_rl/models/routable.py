@@ -96,6 +96,10 @@ class RoutableVLA(Protocol):
 
     config: Any
     backbone: RoutableBackbone
+    #: the diffusion action head (:class:`~ac2vla_rl.models.action_head.DiffusionActionHead`):
+    #: :meth:`sample_actions` decodes with it, and action-guided distillation compares its
+    #: noise predictions under the teacher's and the student's ``z``
+    head: Any
 
     def encode_vision(self, pixels: torch.Tensor, *, traced: bool = False) -> torch.Tensor:
         """``pixels`` uint8 ``[B, 3, H, W]`` -> vision tokens ``[B, N_v, d]`` in grid order

@@ -137,7 +137,7 @@ class VLAPolicyBase(TensorDictModuleBase):
     @property
     def device(self) -> torch.device:
         """The device the model runs on."""
-        return self.vla.cognition.device
+        return self.vla.readout_token(1).device
 
     def reset_noise(self, seed: int | None) -> None:
         """Reseed the policy's noise generator (``None``: use the global RNG)."""
