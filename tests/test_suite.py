@@ -468,3 +468,36 @@ def test_docstring_examples_run(module):
 
     result = doctest.testmod(importlib.import_module(f"ac2vla_rl.eval.suite{module}"))
     assert result.failed == 0 and result.attempted > 0
+
+
+def test_the_readme_shows_the_headline_rows_and_says_when_a_simpler_method_wins():
+    from ac2vla_rl.eval.suite.tables import readme_table, simplest_winner
+
+    def row(success, share):
+        return {"success": success, "success_ci": [0, 1], "flops_share": share, "speedup": 1.0}
+
+    methods = {
+        "dense": row(0.84, 1.0),
+        "ac2": row(0.70, 0.25),
+        "fastv-style": row(0.31, 0.66),
+        "chunk-stride-8": row(0.77, 0.13),
+    }
+    results = {
+        "methods": methods,
+        "perturbed": {
+            "dense": row(0.4, 1.0),
+            "ac2": row(0.5, 0.25),
+            "chunk-stride-8": row(0.3, 0.13),
+        },
+        "episodes": {"main": [0, 49], "tasks": ["Lift"]},
+    }
+    text = readme_table(results)
+    assert "| ac2 |" in text and "| chunk-stride-8 |" in text and "fastv-style" not in text
+    assert "All 4 methods" in text
+    verdict = simplest_winner(results)
+    assert "chunk-stride-8 on the standard suite (77%, ac2 70%)" in verdict
+    assert "ac2 on the perturbed suite (50%, ac2 50%)" in verdict
+    assert verdict.endswith("a simpler method wins.")
+    methods["chunk-stride-8"] = row(0.6, 0.13)
+    assert simplest_winner(results).endswith("ac2 is the most successful method on every suite.")
+    assert simplest_winner({"methods": {"dense": row(0.8, 1.0)}}) == ""

@@ -24,7 +24,9 @@ from ac2vla_rl.eval.suite.stats import _method_summary
 
 __all__ = [
     "README_MARKERS",
+    "README_ROWS",
     "both_suites_lines",
+    "simplest_winner",
     "build_results",
     "readme_table",
     "results_markdown",
@@ -255,12 +257,20 @@ def _sweep_lines(title: str, axis: str, rows: Sequence[Mapping[str, Any]]) -> li
     return lines
 
 
-def both_suites_lines(results: Mapping[str, Any]) -> list[str]:
+#: the README's headline rows: dense, the shipped router and the strongest simple baselines
+#: (every row is in ``table.md``)
+README_ROWS = ("dense", "ac2", "visual-similarity-cache", "chunk-stride-4", "chunk-stride-8")
+
+
+def both_suites_lines(results: Mapping[str, Any], rows: Sequence[str] | None = None) -> list[str]:
     """The methods on both suites side by side: success standard / perturbed (each against
-    dense on the same episodes), FLOPs share and speed-up (standard suite's)."""
+    dense on the same episodes), FLOPs share and speed-up (standard suite's); ``rows``: the
+    methods to show, in the results' order (None: all)."""
     methods, pert = results.get("methods", {}), results.get("perturbed", {})
     if not methods or not pert:
         return []
+    if rows is not None:
+        methods = {k: v for k, v in methods.items() if k in rows}
     lines = [
         "| method | success standard / perturbed | vs dense, points: standard / perturbed "
         "| FLOPs share | speed-up |",
@@ -456,14 +466,56 @@ def readme_table(results: Mapping[str, Any]) -> str:
         f"cores, torch {m.get('torch')}.",
         "",
     ]
-    both = both_suites_lines(results)
+    both = both_suites_lines(results, README_ROWS)
     if both:
         lines += both
     elif results.get("methods"):
         lines += _methods_lines("", results["methods"], ep.get("tasks", []))[2:]
+    verdict = simplest_winner(results)
+    if verdict:
+        lines += ["", verdict]
+    n = len(results.get("methods", {}))
+    lines += ["", f"All {n} methods, the sweeps and the grid: `results/tables/table.md`."]
     if results.get("missing"):
-        lines += ["", "Not yet measured: " + ", ".join(results["missing"]) + "."]
+        lines += ["Not yet measured: " + ", ".join(results["missing"]) + "."]
     return "\n".join(lines)
+
+
+def simplest_winner(results: Mapping[str, Any], method: str = "ac2") -> str:
+    """One generated sentence: per suite, the most successful method at no more than
+    ``method``'s FLOPs share (the standard suite's shares), and whether a simpler one wins
+    ("" when ``method`` is not stored).
+
+    Examples:
+        >>> from ac2vla_rl.eval.suite.tables import simplest_winner
+        >>> rows = {"ac2": {"success": 0.7, "flops_share": 0.25},
+        ...         "chunk-stride-8": {"success": 0.77, "flops_share": 0.13}}
+        >>> simplest_winner({"methods": rows})
+        "At no more than ac2's FLOPs share (25.0%), the most successful method is chunk-stride-8 on the standard suite (77%, ac2 70%): a simpler method wins."
+    """
+    methods = results.get("methods", {})
+    if method not in methods:
+        return ""
+    share = methods[method].get("flops_share") or 0.0
+    parts, wins = [], False
+    for suite, rows in (("standard", methods), ("perturbed", results.get("perturbed", {}))):
+        if method not in rows:
+            continue
+        cheap = [k for k in rows if (methods.get(k, {}).get("flops_share") or 1.0) <= share + 1e-9]
+        best = max(cheap, key=lambda k: (rows[k]["success"], k == method))
+        wins |= best != method
+        parts.append(
+            f"{best} on the {suite} suite ({_pct(rows[best]['success'])}, "
+            f"{method} {_pct(rows[method]['success'])})"
+        )
+    verdict = "a simpler method wins" if wins else f"{method} is"
+    return (
+        f"At no more than {method}'s FLOPs share ({_pct(share, 1)}), the most successful "
+        f"method is {' and '.join(parts)}: {verdict}."
+        if wins
+        else f"At no more than {method}'s FLOPs share ({_pct(share, 1)}), {method} is the most "
+        "successful method on every suite."
+    )
 
 
 def write_readme_table(path: str | os.PathLike, results: Mapping[str, Any]) -> None:
