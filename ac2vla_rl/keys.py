@@ -1,4 +1,4 @@
-"""The public TensorDict keys the policies write and read (DESIGN.md), defined once.
+"""The public TensorDict keys the policies write and read (docs/design.md), defined once.
 
 Every part that reads or writes a gate, route or context key (the policies, the evaluation, the
 Rerun logging, the benchmarks) names it through these constants. The cache entries under

@@ -98,7 +98,7 @@ def _numpy_global_seed(seed: int) -> Iterator[None]:
 class RobosuiteWrapper(_EnvWrapper):
     """A robosuite manipulation env as a TorchRL env with the project's observation keys.
 
-    Keys (per env; see ``DESIGN.md``):
+    Keys (per env; see ``docs/design.md``):
 
     - out, observation: ``pixels`` uint8 ``[3, H, W]`` (the ``camera``'s view, right side up;
       only when ``pixels=True``), ``pixels_wrist`` uint8 ``[3, H, W]`` (when ``wrist_camera``),

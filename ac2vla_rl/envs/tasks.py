@@ -5,7 +5,7 @@ instruction up here), a default horizon, and two object-placement presets:
 
 - ``"default"``: robosuite's own placement ranges (narrow: Lift's cube moves by only +-3 cm);
 - ``"wide"``: wider ranges, so that a policy has to look at the image to succeed (the default for
-  this project's suite, see DESIGN.md "Validity: the policy must need its eyes").
+  this project's suite, see docs/design.md "Validity: the policy must need its eyes").
 
 Examples:
     >>> from ac2vla_rl.envs import TASKS, get_task

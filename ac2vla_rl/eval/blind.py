@@ -1,7 +1,7 @@
 """The blind check: run a policy with its camera images zeroed.
 
 Token pruning and cache reuse only mean something if the policy depends on what it sees
-(DESIGN.md, "Validity"). Evaluating a policy through :class:`BlindPolicy` must make its success
+(docs/design.md, "Validity"). Evaluating a policy through :class:`BlindPolicy` must make its success
 collapse; if it does not, the task's placement is too narrow for the result to mean anything.
 """
 

@@ -1,6 +1,6 @@
 """Compiled inference: the dense VLA's stages as ``torch.compile`` graphs with bucketed static shapes.
 
-On a CPU at batch 1 an eager step is bound by per-operator overhead (``DESIGN.md``, "Speed on a
+On a CPU at batch 1 an eager step is bound by per-operator overhead (``docs/design.md``, "Speed on a
 CPU at batch 1"). :class:`CompiledVLA` compiles the three stages every step pays for, each as
 one graph per input signature (``dynamic=False``):
 

@@ -21,7 +21,7 @@ Analytic FLOPs per sample and dense step (2 FLOPs per multiply-add;
 Action head (DiT, width 128, 1 block, 16 action tokens): ~ 6.5 MFLOP per denoising pass,
 8 DDIM passes plus conditioning ~ 54.5 MFLOP; vision patch embedding ~ 7.4 MFLOP; text and
 proprio projections ~ 1.8 MFLOP. A dense step is ~ 729 MFLOP, the backbone ~ 91% of it
-(DESIGN.md asks >= 85%).
+(docs/design.md asks >= 85%).
 
 Training (behaviour cloning): a sample costs one backbone pass and ``head_repeats`` = 4 head
 passes (the head is cheap, so each backbone pass trains it on 4 noise draws): analytically

@@ -76,7 +76,7 @@ class RouterConfig:
         True
     """
 
-    #: shared hidden width of the projections and the fusion MLP (DESIGN.md: 128)
+    #: shared hidden width of the projections and the fusion MLP (docs/design.md: 128)
     hidden: int = 128
     #: cache-gate temperature T_cache
     t_cache: float = 1.0

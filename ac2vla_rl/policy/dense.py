@@ -1,7 +1,7 @@
 """The dense VLA as a TorchRL policy (a ``TensorDictModule``), and its checkpoint files.
 
 :class:`DenseVLAPolicy` reads ``pixels``, ``proprio`` and ``task_id`` and writes ``action``,
-``action_chunk`` and the gate/route keys of ``DESIGN.md`` with their dense values (everything
+``action_chunk`` and the gate/route keys of ``docs/design.md`` with their dense values (everything
 kept), so a dense policy and a routed one are interchangeable in every pipeline. The action
 context (``prev_action``, ``action_delta``, ``action_delta_norm``, ``step_count``) and the cache
 entries may be present in the input: the dense policy ignores them.

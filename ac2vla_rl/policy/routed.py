@@ -4,7 +4,7 @@
 :class:`~ac2vla_rl.models.routed.RoutedVLA`. It reads the observation, the action context of
 :class:`~ac2vla_rl.transforms.ActionContextTransform` and (with cache reuse on) the cache state
 of :class:`~ac2vla_rl.transforms.CognitionCacheTransform`; it writes the action, the gate and
-route keys of ``DESIGN.md`` (including the step's counted FLOPs) and, like a recurrent policy,
+route keys of ``docs/design.md`` (including the step's counted FLOPs) and, like a recurrent policy,
 the updated cache into ``("next", "cache", ...)``.
 
 The routing options are one :class:`~ac2vla_rl.models.routing.RoutingConfig`. Router
