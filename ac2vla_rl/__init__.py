@@ -9,10 +9,12 @@ Subpackages are imported on demand so that ``import ac2vla_rl`` stays cheap:
 - :mod:`ac2vla_rl.policy`: ``DenseVLAPolicy``, a TensorDict policy with checkpoints.
 - :mod:`ac2vla_rl.bc`: behaviour cloning of the teacher; :mod:`ac2vla_rl.eval`: success rates.
 
-``DEFAULT_TEACHER`` is the path of the dense teacher shipped in this source tree's
-``checkpoints/`` folder (an editable install, ``pip install -e .``, finds it), and
-``DEFAULT_ROUTER`` the router distilled from it (``checkpoints/router.pt``), which routed
-policies built from the default teacher load unless told otherwise.
+The shipped weights are package data, in ``ac2vla_rl/checkpoints/``, so every install (a wheel,
+``pip install .`` or ``pip install -e .``) finds them: ``DEFAULT_TEACHER`` is the dense teacher,
+``DEFAULT_ROUTER`` the router distilled from it, which routed policies built from the default
+teacher load unless told otherwise, and ``DEFAULT_VISUAL_ONLY_ROUTER`` the baseline router
+without action-context inputs (the tables' ``visual-only`` row). Their model cards are
+``checkpoints/README.md`` and ``checkpoints/ROUTER.md`` in the source tree.
 """
 
 from __future__ import annotations
@@ -21,9 +23,18 @@ from pathlib import Path
 
 __version__ = "0.1.0"
 
+_SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 #: the shipped dense teacher checkpoint (see checkpoints/README.md, the model card)
-DEFAULT_TEACHER = Path(__file__).resolve().parent.parent / "checkpoints" / "dense_teacher.pt"
+DEFAULT_TEACHER = _SHIPPED / "dense_teacher.pt"
 #: the shipped router, distilled from DEFAULT_TEACHER (see checkpoints/ROUTER.md, its model card)
-DEFAULT_ROUTER = DEFAULT_TEACHER.with_name("router.pt")
+DEFAULT_ROUTER = _SHIPPED / "router.pt"
+#: the visual-only baseline router (no action-context inputs), distilled from DEFAULT_TEACHER
+#: with the shipped router's recipe (``experiments/distill_router.py --method visual-only``)
+DEFAULT_VISUAL_ONLY_ROUTER = _SHIPPED / "visual_only_router.pt"
 
-__all__ = ["DEFAULT_ROUTER", "DEFAULT_TEACHER", "__version__"]
+__all__ = [
+    "DEFAULT_ROUTER",
+    "DEFAULT_TEACHER",
+    "DEFAULT_VISUAL_ONLY_ROUTER",
+    "__version__",
+]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
@@ -223,8 +222,9 @@ def test_flop_counter_agrees_with_analytic_estimate_within_10_percent(cfg):
 
 
 def test_default_config_is_the_shipped_teachers_but_for_the_text_encoder():
-    path = Path(__file__).resolve().parents[1] / "checkpoints" / "dense_teacher.pt"
-    shipped = torch.load(path, weights_only=True)["config"]
+    import ac2vla_rl
+
+    shipped = torch.load(ac2vla_rl.DEFAULT_TEACHER, weights_only=True)["config"]
     assert shipped["text_encoder"] == "minilm"
     assert VLAConfig(text_encoder="minilm") == VLAConfig.from_dict(shipped)
     # the default needs no optional package: a default model builds offline

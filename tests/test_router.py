@@ -744,16 +744,9 @@ def test_router_checkpoint_restores_its_routing_options_and_arguments_override(t
 
 
 def test_evaluate_flags_override_a_router_checkpoints_routing_options(tmp_path, monkeypatch):
-    import importlib.util
-    import sys
-    from pathlib import Path
+    # the evaluation command (train/evaluate.py is a thin call to it)
+    import ac2vla_rl.eval.evaluate as script
 
-    spec = importlib.util.spec_from_file_location(
-        "evaluate_script", Path(__file__).parents[1] / "train" / "evaluate.py"
-    )
-    script = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "evaluate_script", script)
-    spec.loader.exec_module(script)
     teacher = tiny_teacher()
     path = tmp_path / "dense.pt"
     DenseVLAPolicy(teacher).save_checkpoint(path)

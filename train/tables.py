@@ -14,8 +14,9 @@ one axis on), ``grid`` (keep ratio x layers run, all axes on), ``latency`` (ever
 this process, interleaved, after a warm-up round), ``figure`` (the paper's Figure 4 and the same
 episode's Rerun recording) and ``report`` (``results.json``, ``table.md``, ``pareto.png``).
 Every block of episodes is stored as it finishes: rerun the same command after a crash or a
-stop and it goes on from there. The visual-only row needs ``results/visual_only/router.pt``
-(``bash results/visual_only/run.sh`` distils it with the shipped router's recipe).
+stop and it goes on from there. The visual-only row runs the shipped visual-only router
+(``ac2vla_rl.DEFAULT_VISUAL_ONLY_ROUTER``; ``python experiments/distill_router.py --method
+visual-only`` distils it with the shipped router's recipe; ``--visual-only-router`` picks another).
 """
 
 from __future__ import annotations

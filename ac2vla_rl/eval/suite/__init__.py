@@ -12,7 +12,8 @@ results under ``out/`` as it goes, and a rerun of the same command skips what is
 2. ``main`` (:func:`main_settings`): ``dense``, ``ac2`` (the shipped router, all three axes),
    the ablations ``ac2-no-cache`` (tau_cache 1.0), ``ac2-no-layers`` and ``ac2-no-tokens``, the
    tuned baselines and ``visual-only`` (a router without action-context inputs, distilled with
-   the same recipe: ``results/visual_only/run.sh``) on the *reported* seeds.
+   the same recipe: ``experiments/distill_router.py --method visual-only``) on the *reported*
+   seeds.
 3. ``sweeps`` (:func:`sweep_settings`): one axis at a time with the other two off (the paper's
    Table 5): keep ratio, layers run, tau_cache.
 4. ``grid`` (:func:`grid_settings`): the full method over a keep-ratio x layers-run grid, for the

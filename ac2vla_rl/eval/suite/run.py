@@ -102,7 +102,8 @@ def _table_settings(
         warnings.warn(
             "left out of the main table, their router files are missing: "
             + ", ".join(f"{s.name} ({s.router})" for s in settings["main"] if _router_missing(s))
-            + "; results/visual_only/run.sh distils the visual-only router",
+            + "; experiments/distill_router.py --method visual-only distils the visual-only "
+            "router",
             stacklevel=3,
         )
         settings["main"] = [s for s in settings["main"] if not _router_missing(s)]

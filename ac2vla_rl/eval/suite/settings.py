@@ -155,12 +155,17 @@ def main_settings(
     tuned: Mapping[str, Mapping[str, Any]],
     *,
     router: str = "default",
-    visual_only_router: str = "results/visual_only/router.pt",
+    visual_only_router: str = "default",
     n_layers: int = 6,
 ) -> list[Setting]:
     """The rows of the main table: dense, ac2, its three ablations, the baselines (with the
     ``tuned`` knobs; a baseline missing from ``tuned`` gets its first grid candidate),
-    visual-only and chunk-stride at :data:`MAIN_STRIDES`."""
+    visual-only (``visual_only_router``; ``"default"``: the shipped
+    :data:`ac2vla_rl.DEFAULT_VISUAL_ONLY_ROUTER`) and chunk-stride at :data:`MAIN_STRIDES`."""
+    import ac2vla_rl
+
+    if visual_only_router == "default":
+        visual_only_router = str(ac2vla_rl.DEFAULT_VISUAL_ONLY_ROUTER)
     grids = tuning_grids(n_layers)
     rows = [
         Setting("dense", dense=True),
@@ -280,8 +285,11 @@ class SuiteOptions:
         default="default", metadata={"help": "ac2 router file (default: the shipped router)"}
     )
     visual_only_router: str = field(
-        default="results/visual_only/router.pt",
-        metadata={"help": "the visual-only router (results/visual_only/run.sh distils it)"},
+        default="default",
+        metadata={
+            "help": "the visual-only router file (default: the shipped one; "
+            "experiments/distill_router.py --method visual-only distils it)"
+        },
     )
     out: str = field(default="runs/tables", metadata={"help": "output folder (resumable)"})
     tasks: list[str] = field(

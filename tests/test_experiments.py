@@ -1,0 +1,128 @@
+"""The recipes in ``experiments/``, each run as a user runs it (a fresh process, from the
+repository root) at a tiny size: a tiny teacher for the distillations, one short episode per
+policy for the evaluations."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from _tiny import tiny_vla_config
+
+from ac2vla_rl.models import DenseVLA
+from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+#: appended to every train/distill.py command of a recipe: one tiny round on Lift
+TINY_DISTILL = ["--rounds", "1", "--frames-per-round", "12", "--steps-per-round", "1"]
+TINY_DISTILL += ["--batch-pairs", "2", "--max-steps", "6", "--tasks", "Lift", "--workers", "1"]
+TINY_DISTILL += ["--no-progress"]
+#: the tiny teachers have no vision-pool statistics to calibrate a new router's hash with
+pytestmark = pytest.mark.filterwarnings("ignore:.*has no vision_pool_stats:UserWarning")
+
+
+def recipe(name: str, *flags: str, check: bool = True) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, str(REPO / "experiments" / f"{name}.py"), *flags]
+    done = subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=600)
+    if check:
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    return done
+
+
+@pytest.fixture
+def teacher(tmp_path) -> Path:
+    """A tiny dense teacher checkpoint (32-pixel images)."""
+    torch.manual_seed(0)
+    vla = DenseVLA(tiny_vla_config(image_size=32)).eval()
+    path = tmp_path / "teacher.pt"
+    DenseVLAPolicy(vla).save_checkpoint(path)
+    return path
+
+
+def test_router_eval_runs_dense_and_routed_and_tabulates_them(tmp_path):
+    out = tmp_path / "eval"
+    flags = ["--out-dir", str(out), "--tasks", "Lift", "--episodes", "1", "--max-steps", "4"]
+    done = recipe("router_eval", *flags, "--workers", "1", "--", "--no-time-dense")
+    assert (out / "Lift_sighted.json").is_file() and (
+        out / "Lift_sighted_ac2_routed.json"
+    ).is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["tasks"]) == {"Lift", "all"}
+    assert summary["tasks"]["Lift"]["routed"]["episodes"] == 1
+    assert "| Lift | 0/1 = 0%" in done.stdout and "| all |" in done.stdout
+
+
+def test_router_eval_summarize_only_rebuilds_the_published_summary(tmp_path):
+    published = REPO / "results" / "router_eval_stored"
+    for path in published.glob("*_sighted*.json"):
+        shutil.copy(path, tmp_path)
+    done = recipe("router_eval", "--out-dir", str(tmp_path), "--summarize-only")
+    assert (tmp_path / "summary.json").read_bytes() == (published / "summary.json").read_bytes()
+    assert "| all | 171/200 = 86% (80-90%) | 137/200 = 68% (62-75%) | -17 |" in done.stdout
+
+
+def test_reship_router_changes_only_the_routing_options_named(teacher, tmp_path):
+    router = tmp_path / "router.pt"
+    routed = RoutedVLAPolicy.from_checkpoint(teacher, None, hit_chunk="decode", cache_max_age=3)
+    routed.save_router(router)
+    out = tmp_path / "reshipped.pt"
+    flags = ["--teacher", str(teacher), "--router", str(router), "--out", str(out)]
+    done = recipe("reship_router", *flags, "--", "--hit-chunk", "stored")
+    assert "'hit_chunk': 'stored'" in done.stdout
+    before, after = torch.load(router, weights_only=True), torch.load(out, weights_only=True)
+    assert after["routing"] == {**before["routing"], "hit_chunk": "stored"}
+    assert all(torch.equal(v, after["state_dict"][k]) for k, v in before["state_dict"].items())
+    assert "routing.hit_chunk set to 'stored'" in after["metadata"]["reshipped"]
+    refused = recipe("reship_router", *flags[:4], check=False)  # no --out: refused
+    assert refused.returncode == 2 and "--out is required" in refused.stderr
+    refused = recipe(
+        "reship_router", *flags, "--method", "visual-only", "--", "--tau-cache", "0.3", check=False
+    )
+    assert refused.returncode == 2 and "not 'visual-only'" in refused.stderr
+
+
+@pytest.mark.slow
+def test_distill_router_chains_three_stages_and_reships_the_last(teacher, tmp_path):
+    runs = tmp_path / "runs"
+    flags = ["--method", "visual-only", "--runs", str(runs), "--teacher", str(teacher)]
+    recipe("distill_router", *flags, "--", *TINY_DISTILL)
+    stage3 = torch.load(runs / "vo_stage3" / "router.pt", weights_only=True)
+    assert stage3["metadata"]["distill_options"]["init_router"] == str(
+        runs / "vo_stage2" / "router.pt"
+    )
+    assert stage3["config"]["hash_bits"] == 8 and stage3["routing"]["hit_chunk"] == "decode"
+    shipped = torch.load(runs / "vo_router.pt", weights_only=True)
+    assert shipped["routing"]["method"] == "visual-only"
+    assert shipped["routing"]["hit_chunk"] == "stored"
+    assert not shipped["config"]["action_context"]
+    assert "experiments/distill_router.py" in shipped["metadata"]["reshipped"]
+
+
+def test_budget_router_trains_the_head_alone_and_saves_its_threshold(teacher, tmp_path):
+    init = tmp_path / "stage3.pt"
+    policy = RoutedVLAPolicy.from_checkpoint(teacher, None, seed=0)
+    policy.model.rekey(hash_bits=8, delta_max_norm=2.0)  # the stage-3 router's cache key
+    policy.save_router(init)
+    out = tmp_path / "budget" / "router.pt"
+    flags = ["--teacher", str(teacher), "--init-router", str(init), "--run", str(tmp_path / "run")]
+    done = recipe("budget_router", *flags, "--out", str(out), "--", *TINY_DISTILL)
+    assert "'budget_gate': True" in done.stdout
+    saved = torch.load(out, weights_only=True)
+    assert saved["routing"]["tau_full"] == 0.7 and saved["config"]["budget_gate"]
+    assert RoutedVLAPolicy.from_checkpoint(teacher, out).routing.tau_full == 0.7
+
+
+def test_cross_machine_check_compares_rerun_episodes_with_the_stored_ones(tmp_path):
+    flags = ["--tasks", "Lift", "--episodes", "1", "--max-steps", "4", "--workers", "1"]
+    done = recipe("cross_machine_check", *flags, "--out", str(tmp_path))
+    lines = [line for line in done.stdout.splitlines() if line.strip()]
+    pattern = r"(dense|ac2) Lift success (True|False) lengths \[4\] \[\d+\] flops (True|False)"
+    assert len(lines) == 2 and all(re.fullmatch(pattern, line) for line in lines), lines
