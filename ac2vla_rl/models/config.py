@@ -2,7 +2,7 @@
 
 Default configuration: the shipped teacher
 ------------------------------------------
-``VLAConfig()`` is the configuration of ``checkpoints/dense_teacher.pt`` (model card:
+``VLAConfig()`` is the configuration of ``ac2vla_rl/checkpoints/dense_teacher.pt`` (model card:
 ``checkpoints/README.md``) in every field but ``text_encoder``: the teacher's instruction table
 was built with ``"minilm"``; the default stays ``"hashed"`` so that ``DenseVLA(VLAConfig())``
 builds without the optional ``[text]`` extra (a checkpoint carries its instruction table, so
