@@ -12,10 +12,12 @@ from _tiny import tiny_vla_config
 
 #: the modules that take longest, longest first (a serial run from cold compile caches on the
 #: 2-core CI machine: about 270, 170 (test_suite, before the perturbed suite joined it), 150,
-#: 100, 100, 90 (test_perturbation) and 75 s; the rest take under 45 s each)
+#: 100, 100, 90 (test_perturbation) and 75 s; test_experiments about 130 s in one process on
+#: a loaded machine; the rest take under 45 s each)
 LONGEST_FIRST = (
     "test_kill9_and_determinism",
     "test_suite",
+    "test_experiments",
     "test_demos",
     "test_compiled",
     "test_distill",
