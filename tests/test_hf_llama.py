@@ -184,3 +184,14 @@ def test_one_distillation_step_trains_the_router_alone():
     grads = [p.grad for p in policy.model.router.parameters() if p.grad is not None]
     assert grads and sum(float(g.abs().sum()) for g in grads) > 0
     assert all(torch.equal(before[k], v) for k, v in vla.state_dict().items())
+
+
+def test_fastv_style_pruning_runs_on_the_llama_score_row():
+    vla = tiny_llama_vla()
+    routing = RoutingConfig(method="fastv-style", mode="tokens", keep_ratio=0.5, fastv_layer=0)
+    pixels, proprio, task_id = obs(2)
+    out = step(RoutedVLA(vla, routing=routing), pixels, proprio, task_id)
+    assert out.token_mask.sum(-1).tolist() == [8, 8]  # half of the 16 patches of a 32 px image
+    assert (out.token_scores.amax(-1) == 1).all()
+    dense = step(RoutedVLA(vla, routing=RoutingConfig(mode="dense")), pixels, proprio, task_id)
+    assert (out.flops < dense.flops).all()

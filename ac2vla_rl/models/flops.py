@@ -131,19 +131,29 @@ def gated_backbone_flops(config: VLAConfig, n_tokens: torch.Tensor, layers_run) 
 
 
 def fastv_backbone_flops(
-    config: VLAConfig, n_text: torch.Tensor, kept: torch.Tensor, fastv_layer: int
+    config: VLAConfig,
+    n_text: torch.Tensor,
+    kept: torch.Tensor,
+    fastv_layer: int,
+    block_flops: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """FastV-style backbone per sample (float64 ``[B]``): ``fastv_layer + 1`` full layers (the
     last also computes the cognition token's ``1 x S`` score row), then the remaining layers on
     the ``kept`` ``[B]`` vision tokens and the ``n_text`` ``[B]`` text, proprio and cognition
-    tokens."""
+    tokens. ``block_flops(n_tokens)``: one block's cost (the backbone's own model, e.g.
+    :meth:`~ac2vla_rl.models.backbone.Backbone.block_flops`; ``config``'s block when None)."""
     n_v, d, r = config.n_vision, config.d_model, config.mlp_ratio
+    if block_flops is None:
+
+        def block_flops(n: torch.Tensor) -> torch.Tensor:
+            return backbone_layer_flops(n.double(), d, r)
+
     s_full = n_v + n_text + 2
-    full = backbone_layer_flops(s_full.double(), d, r)
+    full = block_flops(s_full)
     flops = (fastv_layer + 1) * full
     flops += 2 * s_full.double() * d  # the extra attention-score row
     rest = config.n_layers - 1 - fastv_layer
-    flops += rest * backbone_layer_flops((kept + s_full - n_v).double(), d, r)
+    flops += rest * block_flops(kept + s_full - n_v)
     return flops
 
 

@@ -236,7 +236,13 @@ class FastVGates(GateSource):
         z, keep, scores = self.fastv_z(routed, V, E, text_mask, proprio)
         k = keep.sum(-1)
         n_text = text_mask.sum(-1) if text_mask is not None else torch.full_like(k, E.shape[1])
-        flops = fastv_backbone_flops(routed.config, n_text, k, routed.routing.fastv_layer)
+        flops = fastv_backbone_flops(
+            routed.config,
+            n_text,
+            k,
+            routed.routing.fastv_layer,
+            routed.teacher.backbone.block_flops,
+        )
         return BackboneOut(z, flops, keep, scores)
 
     @staticmethod
