@@ -501,3 +501,24 @@ def test_the_readme_shows_the_headline_rows_and_says_when_a_simpler_method_wins(
     methods["chunk-stride-8"] = row(0.6, 0.13)
     assert simplest_winner(results).endswith("ac2 is the most successful method on every suite.")
     assert simplest_winner({"methods": {"dense": row(0.8, 1.0)}}) == ""
+
+
+def test_the_readme_names_the_machine_of_each_latency_group(tmp_path):
+    import json
+
+    from ac2vla_rl.eval.suite.latency import latency_machines
+    from ac2vla_rl.eval.suite.tables import readme_table
+
+    a = {"cpu": "Xeon", "cores": 2, "torch": "2.15"}
+    b = {"cpu": "EPYC", "cores": 2, "torch": "2.16"}
+    for folder, m in ((tmp_path / "latency", a), (tmp_path / "frontier" / "latency", b)):
+        folder.mkdir(parents=True)
+        for task in ("Lift", "Door"):
+            (folder / f"{task}.json").write_text(json.dumps({"spec": {}, "ms": {}, "machine": m}))
+    found = latency_machines(tmp_path, ["Lift", "Door", "Stack"])  # Stack: not stored
+    assert found == {"methods": [a], "chunk-stride": [b]}
+    text = readme_table({"latency_machines": found, "machine": {"cpu": "report box"}})
+    assert "Xeon, 2 cores, torch 2.15 (router methods and baselines)" in text
+    assert "EPYC, 2 cores, torch 2.16 (chunk-stride, beside its own dense run)" in text
+    assert "report box" not in text
+    assert "Machine: report box" in readme_table({"machine": {"cpu": "report box"}})

@@ -24,7 +24,7 @@ from ac2vla_rl.eval.suite.settings import Setting
 from ac2vla_rl.eval.timing import TimedPolicy
 from ac2vla_rl.keys import POLICY_MS
 
-__all__ = ["machine_info", "measure_latency"]
+__all__ = ["latency_machines", "machine_info", "measure_latency"]
 
 
 def measure_latency(
@@ -83,6 +83,25 @@ def measure_latency(
         }
         for s in settings
     }
+
+
+def latency_machines(out: str | os.PathLike, tasks: Sequence[str]) -> dict[str, list[dict]]:
+    """The machines that measured the stored latency of each group: ``"methods"`` (the router
+    methods and baselines, ``out/latency``) and ``"chunk-stride"`` (``out/frontier/latency``),
+    each a list of the distinct :func:`machine_info` records of its tasks' files (empty when
+    nothing is stored). Speed-ups are ratios within a group, so each holds on its machine."""
+    out = Path(out)
+    groups = {"methods": out / "latency", "chunk-stride": out / "frontier" / "latency"}
+    found: dict[str, list[dict]] = {}
+    for group, folder in groups.items():
+        seen: list[dict] = []
+        for task in tasks:
+            data = _read_json(folder / f"{task}.json")
+            m = None if data is None else data.get("machine")
+            if m is not None and m not in seen:
+                seen.append(m)
+        found[group] = seen
+    return found
 
 
 def _measure_task(

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ac2vla_rl.eval.suite.figures import figure4, pareto_plot
-from ac2vla_rl.eval.suite.latency import measure_latency
+from ac2vla_rl.eval.suite.latency import latency_machines, measure_latency
 from ac2vla_rl.eval.suite.runner import NotStored, _atomic_json, _read_json, run_settings
 from ac2vla_rl.eval.suite.settings import (
     PERTURBED_SWEEPS,
@@ -242,6 +242,7 @@ def run_suite(opts: SuiteOptions, command: str = "") -> dict[str, Any]:
     latency, frontier = _latencies(opts, settings, out)
     figure = _figure(opts, settings, out)
     results = build_results(opts, runs, latency, tuning, figure, command, frontier=frontier)
+    results["latency_machines"] = latency_machines(out, opts.tasks)
     results["missing"] += [f"{n} (router file missing)" for n in absent]
     results["missing"] += [f"{phase}: {', '.join(names)}" for phase, names in gaps.items() if names]
     _atomic_json(results, out / "results.json")

@@ -452,7 +452,7 @@ def readme_table(results: Mapping[str, Any]) -> str:
     """The README's headline table, from ``results``: every method on both suites side by side
     (:func:`both_suites_lines`; the standard suite alone while the perturbed one is not
     stored), with the protocol and the machine in one line each."""
-    ep, m = results.get("episodes", {}), results.get("machine", {})
+    ep = results.get("episodes", {})
     first, last = ep.get("main", [0, -1])
     p_first, p_last = ep.get("perturbed", [first, last])
     lines = [
@@ -462,8 +462,7 @@ def readme_table(results: Mapping[str, Any]) -> str:
         "the same initial scenes with the task object displaced once mid-episode; success "
         "against dense is paired per episode (95% CI); "
         "speed-up is the ratio of mean policy step times, interleaved in one process "
-        f"(`results/tables/results.json`). Machine: {m.get('cpu', '?')}, {m.get('cores')} "
-        f"cores, torch {m.get('torch')}.",
+        f"(`results/tables/results.json`). {_machines_line(results)}",
         "",
     ]
     both = both_suites_lines(results, README_ROWS)
@@ -479,6 +478,27 @@ def readme_table(results: Mapping[str, Any]) -> str:
     if results.get("missing"):
         lines += ["Not yet measured: " + ", ".join(results["missing"]) + "."]
     return "\n".join(lines)
+
+
+def _machine_text(m: Mapping[str, Any]) -> str:
+    return f"{m.get('cpu', '?')}, {m.get('cores')} cores, torch {m.get('torch')}"
+
+
+def _machines_line(results: Mapping[str, Any]) -> str:
+    """Where the speed-ups were measured: each latency group's machines (the report's own
+    machine when none is recorded)."""
+    groups = results.get("latency_machines") or {}
+    parts = [
+        f"{'; '.join(_machine_text(m) for m in ms)} ({name})"
+        for name, ms in (
+            ("router methods and baselines", groups.get("methods") or []),
+            ("chunk-stride, beside its own dense run", groups.get("chunk-stride") or []),
+        )
+        if ms
+    ]
+    if not parts:
+        return f"Machine: {_machine_text(results.get('machine', {}))}."
+    return "Speed-ups measured on " + " and ".join(parts) + "."
 
 
 def simplest_winner(results: Mapping[str, Any], method: str = "ac2") -> str:
