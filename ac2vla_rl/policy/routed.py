@@ -55,11 +55,13 @@ from ac2vla_rl.policy.base import VLAPolicyBase, flatten_observation
 from ac2vla_rl.policy.dense import dense_vla_from_dict
 
 __all__ = [
+    "LEGACY_BINDINGS",
     "RoutedVLAPolicy",
     "add_vision_pool_stats",
     "config_fingerprint",
     "load_router",
     "resolve_router",
+    "weights_digest",
 ]
 
 
@@ -87,6 +89,42 @@ def resolve_router(router: str | os.PathLike | None, teacher: str | os.PathLike)
     return Path(router)
 
 
+def weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 (16 hex digits) of a model's weights and buffers (names, dtypes, shapes and
+    bytes): a router is bound to the teacher weights it was distilled from.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.policy.routed import weights_digest
+        >>> a, b = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+        >>> weights_digest(a) == weights_digest(a), weights_digest(a) == weights_digest(b)
+        (True, False)
+    """
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        t = t.detach().cpu().contiguous().reshape(-1)
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _file_sha(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+#: routers saved before routers recorded their teacher's weights (the shipped ones), by the
+#: SHA-256 of the file -> the weights digest of the teacher they were distilled from
+LEGACY_BINDINGS: dict[str, str] = {
+    "34dd4946348e2025": "dec112fde4fff3be",  # ac2vla_rl/checkpoints/router.pt
+    "a1c03f0b914a7f10": "dec112fde4fff3be",  # ac2vla_rl/checkpoints/visual_only_router.pt
+    "1b8d710c871c17fa": "dec112fde4fff3be",  # results/router_budget/router.pt
+}
+
+
 def config_fingerprint(config: VLAConfig) -> str:
     """SHA-256 (16 hex digits) of the teacher's config: a router is bound to its teacher."""
     blob = json.dumps(config.to_dict(), sort_keys=True).encode()
@@ -94,21 +132,33 @@ def config_fingerprint(config: VLAConfig) -> str:
 
 
 def load_router(
-    path: str | os.PathLike, teacher_config: VLAConfig
+    path: str | os.PathLike, teacher_config: VLAConfig, teacher_weights: str | None = None
 ) -> tuple[ActionPriorRouter, dict[str, Any]]:
-    """Load a router checkpoint for a teacher of ``teacher_config``; returns it and its metadata
+    """Load a router checkpoint for a teacher of ``teacher_config`` (and, when given, weights
+    digest ``teacher_weights``, :func:`weights_digest`); returns it and its metadata
     (``"hash"``: the vision hash's calibration; ``"routing"``: the saved
     :class:`~ac2vla_rl.models.routing.RoutingConfig` as a dict, when saved).
 
     Raises:
         FileNotFoundError: no file. ValueError: corrupt file, wrong format, a router trained
-            for another teacher config, or weights that do not fit.
+            for another teacher config or distilled from other teacher weights (the digest
+            the router recorded, or :data:`LEGACY_BINDINGS` for a shipped router saved before
+            routers recorded it), or weights that do not fit.
     """
     data = load_checkpoint(path, "router")
     if data["teacher"] != config_fingerprint(teacher_config):
         raise ValueError(
             f"{str(path)!r} is a router for another teacher (config fingerprint "
             f"{data['teacher']}, this teacher's is {config_fingerprint(teacher_config)})"
+        )
+    bound = dict(data.get("metadata", {})).get("teacher_weights")
+    bound = bound or LEGACY_BINDINGS.get(_file_sha(path))
+    if teacher_weights is not None and bound is not None and bound != teacher_weights:
+        raise ValueError(
+            f"{str(path)!r} was distilled from another teacher (weights digest {bound}; this "
+            f"teacher's is {teacher_weights}): a router is bound to the weights it was "
+            "distilled from. Distil one for this teacher (python train/distill.py --teacher "
+            "...), or pass router_path='none' (--router none) for an untrained router"
         )
     router = ActionPriorRouter(teacher_config, RouterConfig.from_dict(dict(data["config"])))
     try:
@@ -265,7 +315,7 @@ class RoutedVLAPolicy(VLAPolicyBase):
         asked_default = router_path is not None and str(router_path) == "default"
         router_path = resolve_router(router_path, teacher_path)
         if router_path is not None:
-            router, meta = load_router(router_path, teacher.config)
+            router, meta = load_router(router_path, teacher.config, weights_digest(teacher))
             hash_stats = meta.get("hash")
             if "routing" in meta:
                 saved = RoutingConfig.from_dict(meta["routing"])
@@ -309,7 +359,11 @@ class RoutedVLAPolicy(VLAPolicyBase):
             "router",
             config=router.config.to_dict(),
             state_dict=router.state_dict(),
-            metadata={**dict(metadata or {}), "hash": hash_stats},
+            metadata={
+                **dict(metadata or {}),
+                "hash": hash_stats,
+                "teacher_weights": weights_digest(self.vla),
+            },
             teacher=config_fingerprint(self.config),
             routing=self.routing.to_dict(),
         )
