@@ -176,6 +176,53 @@ class BCDataset:
             )
         return cls(frames, chunk_indices(episode, chunk_len))
 
+    @classmethod
+    def concat(cls, datasets: Sequence[BCDataset]) -> BCDataset:
+        """One dataset of several (e.g. a standard and a disturbed demonstration store).
+
+        The frames are concatenated in memory (only the keys training reads), and each
+        dataset's chunk indices are shifted by the frames before it, so a chunk never crosses
+        from one dataset into the next. One dataset is returned as it is (still memory-mapped).
+
+        Raises:
+            ValueError: no dataset, or datasets that differ in chunk length or in how their
+                chunks are held (stored ``action_chunk`` against indices into ``action``).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from ac2vla_rl.bc import BCDataset
+            >>> def one(n):
+            ...     return BCDataset(TensorDict({"pixels": torch.zeros(n, 3, 8, 8, dtype=torch.uint8),
+            ...         "proprio": torch.zeros(n, 9), "task_id": torch.zeros(n, 1, dtype=torch.long),
+            ...         "action_chunk": torch.zeros(n, 4, 7)}, [n]))
+            >>> len(BCDataset.concat([one(3), one(2)]))
+            5
+        """
+        datasets = list(datasets)
+        if not datasets:
+            raise ValueError("BCDataset.concat needs at least one dataset, got none")
+        if len(datasets) == 1:
+            return datasets[0]
+        lengths = {d.chunk_len for d in datasets}
+        indexed = {d.chunk_index is not None for d in datasets}
+        if len(lengths) > 1 or len(indexed) > 1:
+            raise ValueError(
+                "BCDataset.concat needs datasets of one chunk length and one chunk layout; got "
+                f"chunk lengths {sorted(lengths)} and "
+                f"{'both stored chunks and action indices' if len(indexed) > 1 else 'one layout'}"
+            )
+        keys = ["pixels", "proprio", "task_id"]
+        keys.append("action" if datasets[0].chunk_index is not None else "action_chunk")
+        frames = torch.cat([d.frames.select(*keys).to_tensordict() for d in datasets], dim=0)
+        if datasets[0].chunk_index is None:
+            return cls(frames)
+        offsets = torch.cumsum(torch.tensor([0] + [len(d) for d in datasets[:-1]]), 0)
+        index = torch.cat(
+            [d.chunk_index + int(o) for d, o in zip(datasets, offsets, strict=True)], dim=0
+        )
+        return cls(frames, index)
+
     def __len__(self) -> int:
         return self.frames.shape[0]
 

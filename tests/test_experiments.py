@@ -126,3 +126,17 @@ def test_cross_machine_check_compares_rerun_episodes_with_the_stored_ones(tmp_pa
     lines = [line for line in done.stdout.splitlines() if line.strip()]
     pattern = r"(dense|ac2) Lift success (True|False) lengths \[4\] \[\d+\] flops (True|False)"
     assert len(lines) == 2 and all(re.fullmatch(pattern, line) for line in lines), lines
+
+
+def test_teacher_tolerance_tabulates_each_teacher_against_its_own_dense_run(teacher, tmp_path):
+    out = tmp_path / "tol"
+    flags = ["--out-dir", str(out), "--teachers", f"a={teacher}", f"b={teacher}"]
+    flags += ["--settings", "dense", "tokens-0.4", "--tasks", "Lift", "--episodes", "1"]
+    done = recipe("teacher_tolerance", *flags, "--max-steps", "3", "--workers", "1")
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"a", "b"} and set(summary["a"]) == {"dense", "tokens-0.4"}
+    assert summary["a"]["tokens-0.4"]["episodes"] == 1
+    assert (out / "a" / "tokens-0.4").is_dir()
+    assert "| tokens-0.4 | 0 (0/1 = 0%, +0) | 0 (0/1 = 0%, +0) |" in done.stdout
+    bad = recipe("teacher_tolerance", "--settings", "nope", "--out-dir", str(out), check=False)
+    assert bad.returncode != 0 and "unknown settings" in bad.stderr + bad.stdout

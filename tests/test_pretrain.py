@@ -85,6 +85,29 @@ def test_memmap_buffer_and_done_flags_give_the_same_chunks(tmp_path):
     assert torch.equal(got, ref)
 
 
+def test_concatenated_stores_keep_each_episode_chunks_inside_its_own_store():
+    a, b = demos(2, 5), demos(3, 5)
+    da, db = BCDataset.from_source(a, chunk_len=4), BCDataset.from_source(b, chunk_len=4)
+    both = BCDataset.concat([da, db])
+    assert len(both) == len(da) + len(db) == 25
+    got = both.get(torch.arange(25))
+    assert torch.equal(got["action_chunk"][:10], da.get(torch.arange(10))["action_chunk"])
+    assert torch.equal(got["action_chunk"][10:], db.get(torch.arange(15))["action_chunk"])
+    assert torch.equal(got["pixels"][10:], db.get(torch.arange(15))["pixels"])
+    # the last frame of the first store pads with its own last action, not the next store's
+    assert torch.equal(got["action_chunk"][9], da.frames["action"][[9, 9, 9, 9]])
+    assert BCDataset.concat([da]) is da
+    with pytest.raises(ValueError, match="chunk length"):
+        BCDataset.concat([da, BCDataset.from_source(demos(), chunk_len=3)])
+    with pytest.raises(ValueError, match="at least one"):
+        BCDataset.concat([])
+
+
+def test_pretrain_takes_several_demo_stores():
+    assert pretrain.parse_args(["--demos", "a", "b"]).demos == ["a", "b"]
+    assert pretrain.parse_args(["--demos", "a"]).demos == ["a"]
+
+
 def test_chunk_length_must_match_the_model():
     data = BCDataset.from_source(demos(), chunk_len=5)
     with pytest.raises(ValueError, match="chunk_len=4"):
@@ -229,7 +252,7 @@ def test_pretrain_keeps_every_flag_and_default_of_before_embedding_bc_options():
     # the flags train/pretrain.py had when PretrainArgs copied BCOptions' fields, and their
     # defaults (--checkpoint-every was 250 in the script: BCOptions' default now)
     before = {
-        "demos": "demos",
+        "demos": ["demos"],  # was one folder; one folder still parses to this
         "out": "checkpoints/dense.pt",
         "train_checkpoint": "checkpoints/dense.train.pt",
         "text_encoder": "minilm",

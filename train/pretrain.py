@@ -2,6 +2,7 @@
 
     python train/pretrain.py --demos demos/ --out checkpoints/dense.pt
     python train/pretrain.py --demos demos/ --out checkpoints/dense.pt --steps 8000 --eval-every 1000
+    python train/pretrain.py --demos demos/ demos_disturbed/ --out checkpoints/dense.pt
 
 Every field of :class:`PretrainArgs` is a flag (``--batch-size 32``). Interrupted runs resume
 from ``--train-checkpoint`` with the same result as an uninterrupted run; ``--out`` receives the
@@ -28,10 +29,12 @@ from ac2vla_rl.policy import DenseVLAPolicy
 class PretrainArgs:
     """Options of ``train/pretrain.py``."""
 
-    demos: str = field(
-        default="demos",
+    demos: list[str] = field(
+        default_factory=lambda: ["demos"],
         metadata={
-            "help": "demo store written by train/collect.py (read with ac2vla_rl.demos.load_demos)"
+            "help": "demo stores written by train/collect.py (read with "
+            "ac2vla_rl.demos.load_demos), e.g. a standard and a disturbed one (--perturb); "
+            "several are trained on together"
         },
     )
     out: str = field(
@@ -92,7 +95,9 @@ def main(argv: list[str] | None = None) -> None:
     else:
         config = VLAConfig(text_encoder=args.text_encoder, **overrides)
         chunk_len = config.chunk_len
-    data = BCDataset.from_source(load_demos(args.demos), chunk_len=chunk_len)
+    data = BCDataset.concat(
+        [BCDataset.from_source(load_demos(path), chunk_len=chunk_len) for path in args.demos]
+    )
     result = train_bc(config, data, options)
 
     # the cache hash's calibration: pooled vision statistics over a seeded sample of frames
