@@ -258,6 +258,46 @@ def test_a_crashed_run_keeps_its_finished_blocks_and_resumes_to_the_same_result(
     assert resumed == straight
 
 
+def test_a_sweep_reuses_the_same_episodes_stored_under_a_main_row_name(
+    teacher, tmp_path, monkeypatch
+):
+    calls = []
+
+    def stub(setting, teacher_, task, indices, seed, env_options, threads):
+        calls.append(setting.name)
+        return [(i % 2 == 0, 3, {"flops_per_step": float(i)}) for i in indices]
+
+    monkeypatch.setattr(runner, "_worker_block", stub)
+    kw = dict(teacher=teacher, block=2, max_steps=3)
+    row = Setting("chunk-stride-8", routing={"method": "chunk-stride", "stride": 8})
+    main = run_settings([row], ["Lift"], 4, 0, out=tmp_path / "main", **kw)
+    same = Setting("sweep-stride=8", routing={"method": "chunk-stride", "stride": 8})
+    other = Setting("sweep-stride=4", routing={"method": "chunk-stride", "stride": 4})
+    swept = run_settings(
+        [same, other], ["Lift"], 2, 0, out=tmp_path / "sweeps", reuse=[tmp_path / "main"], **kw
+    )
+    assert calls == ["chunk-stride-8", "chunk-stride-8", "sweep-stride=4"]  # stride 8 not rerun
+    assert (
+        swept["sweep-stride=8"]["Lift"]["success"] == main["chunk-stride-8"]["Lift"]["success"][:2]
+    )
+    copied = json.loads((tmp_path / "sweeps/episodes/sweep-stride=8/Lift_0_2.json").read_text())
+    assert copied["spec"]["name"] == "sweep-stride=8"
+    assert copied["reused_from"].endswith("main/episodes/chunk-stride-8/Lift_0_2.json")
+    # another spec (other env options) is not the same episodes
+    calls.clear()
+    run_settings(
+        [same],
+        ["Lift"],
+        2,
+        0,
+        out=tmp_path / "p",
+        reuse=[tmp_path / "main"],
+        env_kwargs={"perturb": "default"},
+        **kw,
+    )
+    assert calls == ["sweep-stride=8"]
+
+
 def test_blocks_run_block_then_task_then_setting_so_a_cut_off_run_holds_a_balanced_table(
     teacher, tmp_path, monkeypatch
 ):

@@ -40,6 +40,10 @@ def _phase_runs(
     perturbed = suite == "perturbed"
     stored_only = phase not in opts.phases or suite not in opts.suites
 
+    root = Path(opts.out) / "perturbed" if perturbed else Path(opts.out)
+    # the same episodes stored by another phase of this suite (a sweep repeating a main row)
+    reuse = [root / other for other in ("main", "sweeps") if other != phase]
+
     def run(rows: Sequence[Setting]) -> dict[str, Any]:
         return run_settings(
             rows,
@@ -47,13 +51,14 @@ def _phase_runs(
             episodes,
             opts.seed,
             teacher=opts.teacher_path,
-            out=Path(opts.out) / "perturbed" / phase if perturbed else Path(opts.out) / phase,
+            out=root / phase,
             block=opts.block,
             workers=opts.workers,
             max_steps=opts.max_steps,
             progress=(f"{phase} ({suite})" if perturbed else phase) if opts.progress else None,
             stored_only=stored_only,
             env_kwargs={"perturb": opts.perturb} if perturbed else None,
+            reuse=reuse,
         )
 
     try:

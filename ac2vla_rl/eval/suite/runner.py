@@ -127,9 +127,12 @@ def _plan_blocks(
     out: str | os.PathLike,
     env_options: Mapping[str, Any],
     units: _Units,
+    reuse: Sequence[Path] = (),
+    write_reused: bool = True,
 ) -> list[_Block]:
     """The blocks to run, in order (block, task, setting); the stored ones with the same spec
-    go into ``units`` instead."""
+    go into ``units`` instead, and so do the same episodes stored under another setting's name
+    in a folder of ``reuse`` (written to this setting's file too, with ``write_reused``)."""
     specs = {s.name: s.spec(teacher) for s in settings}
     todo = []
     for b in blocks:
@@ -147,9 +150,29 @@ def _plan_blocks(
                 old = _read_json(path)
                 if old is not None and old.get("spec") == spec:
                     units[(s.name, task, b[0])] = old
+                elif (same := _same_block(reuse, path, spec)) is not None:
+                    units[(s.name, task, b[0])] = same
+                    if write_reused:
+                        _atomic_json(same, path)
                 else:
                     todo.append((s, task, b, path, spec))
     return todo
+
+
+def _same_block(folders: Sequence[Path], path: Path, spec: Mapping[str, Any]) -> dict | None:
+    """A block stored under one of ``folders`` (``<folder>/episodes/<setting>/<file>``) whose
+    spec equals ``spec`` but for the setting's name (the same episodes of the same settings: a
+    main-table row that a sweep repeats, e.g. ``chunk-stride-8`` and ``sweep-stride=8``), as a
+    unit of ``spec`` that names where it came from (``reused_from``); None if there is none."""
+    bare = {k: v for k, v in spec.items() if k != "name"}
+    for folder in folders:
+        for other in sorted(Path(folder).glob(f"episodes/*/{path.name}")):
+            unit = _read_json(other)
+            if unit is None or "spec" not in unit or "reused_from" in unit:
+                continue
+            if {k: v for k, v in unit["spec"].items() if k != "name"} == bare:
+                return {**unit, "spec": dict(spec), "reused_from": other.as_posix()}
+    return None
 
 
 def _run_blocks(
@@ -214,11 +237,15 @@ def run_settings(
     progress: str | None = None,
     stored_only: bool = False,
     env_kwargs: Mapping[str, Any] | None = None,
+    reuse: Sequence[str | os.PathLike] = (),
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Every setting on episodes ``seed .. seed + episodes - 1`` of every task (module docstring:
     blocks, resuming, order). With ``stored_only``, nothing runs: :class:`NotStored` is raised
     when a block is not stored. ``env_kwargs`` go to every env (``{"perturb": "default"}``: the
-    perturbed suite) and into every block's spec.
+    perturbed suite) and into every block's spec. A block stored under another folder of
+    ``reuse`` (another phase's ``out``) with the same spec but the setting's name is not run
+    again: the episodes are deterministic under their spec, so its results are this block's
+    (copied to this block's file with ``reused_from`` naming the source).
 
     Returns:
         setting name -> task -> ``{"seeds", "success": [bool], "lengths": [int], "stats":
@@ -235,7 +262,18 @@ def run_settings(
     env_options = {"pixels": True, "max_steps": max_steps, **(env_kwargs or {})}
     blocks = [list(range(b, min(b + block, episodes))) for b in range(0, episodes, block)]
     units: _Units = {}
-    todo = _plan_blocks(settings, tasks, blocks, seed, teacher, out, env_options, units)
+    todo = _plan_blocks(
+        settings,
+        tasks,
+        blocks,
+        seed,
+        teacher,
+        out,
+        env_options,
+        units,
+        reuse=[Path(r) for r in reuse],
+        write_reused=not stored_only,
+    )
     if stored_only and todo:
         raise NotStored(f"{len(todo)} blocks of episodes are not stored under {out}")
     bar = _Progress(progress, sum(len(u[2]) for u in todo), names)
