@@ -322,6 +322,13 @@ class BCOptions:
         "how --token-keep's share is drawn: step (once per step for all its samples, the first "
         "recipe) or sample (per sample)",
     )
+    token_weighting: str = _option(
+        "cells",
+        "how --token-drop's kept tokens weigh in attention: cells (each counts for the dropped "
+        "patches nearest to it, the proportional attention; routed policies run it with "
+        "token_weighting='cells') or none (plain attention over the kept tokens, the routed "
+        "policy's default)",
+    )
     layer_drop: float = _option(
         0.0,
         "stochastic depth: each sample skips backbone block l with probability "
@@ -437,6 +444,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "token_drop",
         "token_keep",
         "token_keep_draw",
+        "token_weighting",
         "layer_drop",
     ):
         if name in saved and saved[name] != getattr(opts, name):
@@ -584,6 +592,8 @@ def _train_steps(
     model, opt, history = state.model, state.optimizer, state.history
     check_token_drop(opts.token_drop, opts.token_keep)
     check_layer_drop(opts.layer_drop)
+    if opts.token_weighting not in ("cells", "none"):
+        raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
     if opts.token_keep_draw not in TOKEN_KEEP_DRAWS:
         raise ValueError(
             f"token_keep_draw must be one of {', '.join(TOKEN_KEEP_DRAWS)}, got "
@@ -621,6 +631,7 @@ def _train_steps(
                 token_keep=tuple(opts.token_keep),
                 token_keep_draw=opts.token_keep_draw,
                 layer_drop=opts.layer_drop,
+                cells=opts.token_weighting == "cells",
             )
         opt.zero_grad(set_to_none=True)
         loss.backward()

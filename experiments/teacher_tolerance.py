@@ -15,6 +15,9 @@ ac2vla_rl.eval.evaluate``):
 - ``dense``: the teacher as it is;
 - ``tokens-0.4``: 40% of the vision tokens kept on every step (``--mode tokens --keep-ratio 0.4
   --router none``: the untrained router's top-k, hard compaction, RoPE-aligned positions);
+- ``tokens-0.4-cells``: the same with proportional attention (``--token-weighting cells``: each
+  kept token counts for the dropped patches nearest to it, as token-dropout training runs it by
+  default);
 - ``layers-2``: 2 of the 6 backbone layers skipped on every step (``--mode layers
   --num-layers-skipped 2 --router none``);
 - ``fastv-0.4``: FastV-style pruning to 40% after the first 2 layers (``--method fastv-style
@@ -43,6 +46,8 @@ from ac2vla_rl.eval.evaluate import main as evaluate
 SETTINGS: dict[str, list[str]] = {
     "dense": ["--mode", "dense"],
     "tokens-0.4": ["--mode", "tokens", "--keep-ratio", "0.4", "--router", "none"],
+    "tokens-0.4-cells": ["--mode", "tokens", "--keep-ratio", "0.4", "--router", "none"]
+    + ["--token-weighting", "cells"],
     "layers-2": ["--mode", "layers", "--num-layers-skipped", "2", "--router", "none"],
     "fastv-0.4": ["--method", "fastv-style", "--mode", "tokens", "--keep-ratio", "0.4"],
     "static-3-4": ["--method", "static-layer-drop", "--mode", "layers", "--static-drop", "3", "4"],

@@ -76,7 +76,8 @@ def test_a_skipped_block_is_the_identity_on_its_residual_stream(monkeypatch):
     assert not torch.allclose(z[0], full[0], atol=1e-4)
 
 
-def test_the_token_dropout_forward_equals_the_compacted_inference_path(monkeypatch):
+@pytest.mark.parametrize("weighting", ["cells", "none"])
+def test_the_token_dropout_forward_equals_the_compacted_inference_path(monkeypatch, weighting):
     torch.manual_seed(0)
     vla = DenseVLA(SMALL).eval()
     batch = _batch(4)
@@ -86,9 +87,15 @@ def test_the_token_dropout_forward_equals_the_compacted_inference_path(monkeypat
     monkeypatch.setattr(vla_module, "stochastic_depth_mask", lambda *a: layer_mask)
     with torch.no_grad():
         z = _z_of_loss(
-            vla, batch, monkeypatch, token_drop=1.0, token_keep_draw="sample", layer_drop=0.3
+            vla,
+            batch,
+            monkeypatch,
+            token_drop=1.0,
+            token_keep_draw="sample",
+            layer_drop=0.3,
+            cells=weighting == "cells",
         )
-        routed = RoutedVLA(vla, token_weighting="cells")
+        routed = RoutedVLA(vla, token_weighting=weighting)
         V, E, text_mask, proprio = _inputs(vla, batch)
         z_routed, n_tok = routed.backbone_z(V, E, text_mask, proprio, token_mask, layer_mask)
     torch.testing.assert_close(z, z_routed, rtol=1e-5, atol=1e-5)
@@ -137,6 +144,7 @@ def test_layer_drop_gradients_reach_every_block():
         ({"layer_drop": 1.0}, "layer_drop must be in \\[0, 1\\)"),
         ({"layer_drop": -0.1}, "layer_drop must be in"),
         ({"token_keep_draw": "batch"}, "token_keep_draw must be one of step, sample"),
+        ({"token_weighting": "prop"}, "token_weighting must be cells or none"),
     ],
 )
 def test_bad_regulariser_options_are_refused_before_training(options, message):
@@ -145,7 +153,28 @@ def test_bad_regulariser_options_are_refused_before_training(options, message):
 
 
 def test_pretrain_flags_set_the_regularisers():
-    args = pretrain.parse_args(["--layer-drop", "0.2", "--token-keep-draw", "sample"])
+    args = pretrain.parse_args(
+        ["--layer-drop", "0.2", "--token-keep-draw", "sample", "--token-weighting", "none"]
+    )
     assert args.bc.layer_drop == 0.2 and args.bc.token_keep_draw == "sample"
+    assert args.bc.token_weighting == "none"
     default = pretrain.parse_args([]).bc
     assert default.layer_drop == 0.0 and default.token_keep_draw == "step"
+    assert default.token_weighting == "cells"  # the first recipe's proportional attention
+
+
+@pytest.mark.parametrize(("weighting", "cells"), [("cells", True), ("none", False)])
+def test_train_bc_runs_token_dropout_with_the_token_weighting_asked_for(
+    monkeypatch, weighting, cells
+):
+    seen = []
+    real = DenseVLA.loss
+
+    def spy(self, batch, *args, **kw):
+        seen.append(kw["cells"])
+        return real(self, batch, *args, **kw)
+
+    monkeypatch.setattr(DenseVLA, "loss", spy)
+    opts = BCOptions(steps=1, progress=False, token_drop=0.5, token_weighting=weighting)
+    train_bc(CFG, demos(), opts)
+    assert seen == [cells]
