@@ -40,12 +40,13 @@ from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
 
 from ac2vla_rl.models.cache import quantize_delta_norm
-from ac2vla_rl.models.router import cache_cue
+from ac2vla_rl.models.router import cache_cue, plan_cue
 from ac2vla_rl.policy.base import episode_starts, flatten_observation
 from ac2vla_rl.policy.routed import RoutedVLAPolicy
 
 __all__ = [
     "CACHE_AVAILABLE",
+    "CHUNK_CACHED",
     "CUE",
     "DAggerPolicy",
     "FRAME_KEYS",
@@ -67,6 +68,9 @@ TEACHER_ACTS = ("distill", "teacher_acts")
 CACHE_AVAILABLE = ("distill", "cache_available")
 #: the student's cached feature for that key (zeros where none): what a reuse would give
 Z_CACHED = ("distill", "z_cached")
+#: with ``reuse="latest"``: the chunk a reuse would execute on the frame (the last plan's,
+#: advanced by its age; zeros where none), against which the teacher's fresh chunk labels reuse
+CHUNK_CACHED = ("distill", "chunk_cached")
 #: what a stored frame holds (plus ``"episode"``)
 FRAME_KEYS = (
     "pixels",
@@ -79,6 +83,7 @@ FRAME_KEYS = (
     TEACHER_ACTS,
     CACHE_AVAILABLE,
     Z_CACHED,
+    CHUNK_CACHED,
 )
 
 
@@ -116,6 +121,7 @@ class DAggerPolicy(TensorDictModuleBase):
             TEACHER_ACTS,
             CACHE_AVAILABLE,
             Z_CACHED,
+            CHUNK_CACHED,
         ]
         self.reseed(seed)
 
@@ -154,6 +160,9 @@ class DAggerPolicy(TensorDictModuleBase):
         if available is None:
             available = torch.zeros(n, 1, dtype=torch.bool, device=student.device)
         cached = out.cached_z if out.cached_z is not None else torch.zeros_like(z_tea)
+        cached_chunk = out.cached_chunk
+        if cached_chunk is None:
+            cached_chunk = torch.zeros(n, *student.config.chunk_shape, device=student.device)
         for key, value in (
             ("action", action),
             (Z_TEACHER, z_tea),
@@ -161,6 +170,7 @@ class DAggerPolicy(TensorDictModuleBase):
             (TEACHER_ACTS, acts[:, None]),
             (CACHE_AVAILABLE, available),
             (Z_CACHED, cached.to(z_tea.dtype)),
+            (CHUNK_CACHED, cached_chunk.float()),
         ):
             tensordict.set(key, value.reshape(*lead, *value.shape[1:]).to(out_device))
         return tensordict
@@ -171,7 +181,19 @@ def _empty_cue(tensordict: TensorDictBase, student: RoutedVLAPolicy) -> torch.Te
     rc = student.model.router_config
     norm = tensordict.get("action_delta_norm").reshape(-1)
     q = quantize_delta_norm(norm, rc.delta_bins, rc.delta_max_norm).to(student.device)
-    return cache_cue(q, rc.delta_bins, None, None, None, None, None)
+    return empty_cue(q, rc, student.config.chunk_len)
+
+
+def empty_cue(delta_bin: torch.Tensor, rc: Any, chunk_len: int) -> torch.Tensor:
+    """The router's cue with no cache (or an empty one): the delta bin's one-hot, zeros, and
+    with ``rc.plan_cue`` no plan available (:func:`~ac2vla_rl.models.router.plan_cue`)."""
+    cue = cache_cue(delta_bin, rc.delta_bins, None, None, None, None, None)
+    if not rc.plan_cue:
+        return cue
+    b = cue.shape[0]
+    none = torch.zeros(b, dtype=torch.bool, device=cue.device)
+    zero = torch.zeros(b, dtype=torch.long, device=cue.device)
+    return torch.cat((cue, plan_cue(zero, none, zero.float(), chunk_len)), dim=-1)
 
 
 def gather_round(
@@ -283,10 +305,11 @@ def demo_frames(
             "prev_action": prev,
             "step_count": step,
             Z_TEACHER: torch.cat(z),
-            CUE: cache_cue(q, rc.delta_bins, None, None, None, None, None),
+            CUE: empty_cue(q, rc, teacher.config.chunk_len),
             TEACHER_ACTS: torch.ones(n, 1, dtype=torch.bool),
             CACHE_AVAILABLE: torch.zeros(n, 1, dtype=torch.bool),
             Z_CACHED: torch.zeros(n, teacher.config.d_model),
+            CHUNK_CACHED: torch.zeros(n, *teacher.config.chunk_shape),
             "episode": episode - episode.min() + int(episode_offset),
         },
         [n],

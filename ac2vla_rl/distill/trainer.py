@@ -47,6 +47,7 @@ import ac2vla_rl
 from ac2vla_rl.diskspace import check_free_space
 from ac2vla_rl.distill.gather import (
     CACHE_AVAILABLE,
+    CHUNK_CACHED,
     CUE,
     Z_CACHED,
     Z_TEACHER,
@@ -133,6 +134,20 @@ class DistillOptions:
         metadata={
             "help": "reuse is good when the cached z moves the teacher's chunk by less than "
             "this (mean absolute action difference)"
+        },
+    )
+    reuse_actions: int = field(
+        default=4,
+        metadata={
+            "help": "reuse='latest': reuse is good when the next this many actions of the last "
+            "plan are within --reuse-tolerance of the teacher's fresh chunk"
+        },
+    )
+    perturb: str = field(
+        default="none",
+        metadata={
+            "help": "gathering envs' disturbance: none, default (the perturbed suite), or "
+            "steps=A-B,cm=LO-HI (the reuse gate learns where a displaced object needs a re-plan)"
         },
     )
     budget_gate: bool = field(
@@ -235,6 +250,8 @@ class DistillOptions:
             raise ValueError("train_only 'budget' needs budget_gate (the head it trains)")
         if self.budget_tolerance <= 0:
             raise ValueError(f"budget_tolerance must be > 0, got {self.budget_tolerance}")
+        if self.reuse_actions < 1:
+            raise ValueError(f"reuse_actions must be >= 1, got {self.reuse_actions}")
         if not self.routing.uses_router:
             raise ValueError(
                 f"method {self.routing.method!r} has no router to distil; use ac2 or visual-only"
@@ -310,7 +327,10 @@ def make_student(opts: DistillOptions) -> RoutedVLAPolicy:
     else:
         torch.manual_seed(opts.seed)
         rc = RouterConfig(
-            hidden=opts.hidden, position_bias=opts.position_bias, budget_gate=opts.budget_gate
+            hidden=opts.hidden,
+            position_bias=opts.position_bias,
+            budget_gate=opts.budget_gate,
+            plan_cue=opts.routing.reuse == "latest",  # the plan's age and the scene's change
         )
         policy = RoutedVLAPolicy.from_checkpoint(
             opts.teacher, None, device=opts.device, seed=opts.seed, router_config=rc, **overrides
@@ -423,7 +443,18 @@ def train_step(
         terms["tokens"] = token_budget_loss(out.token_scores, float(_keep_share(r, cfg)))
     if out.layer_probs is not None:
         terms["layers"] = layer_budget_loss(out.layer_probs, opts.layer_run_fraction)
-    if out.p_cache is not None and use_reuse:
+    if out.p_cache is not None and use_reuse and r.reuse == "latest":
+        # frame t's reuse label: the last plan's chunk, advanced to t (what a reuse executes),
+        # against the teacher's fresh chunk at t, over the next reuse_actions actions; only
+        # where a plan was available (elsewhere nothing can be reused)
+        m = opts.reuse_actions
+        stored = frames[CHUNK_CACHED].float().reshape(p, 2, *chunks.shape[2:])[:, 1]
+        available = frames[CACHE_AVAILABLE].reshape(p, 2)[:, 1].bool()
+        good = reuse_labels(stored[:, :m], chunks[:, 1, :m], opts.reuse_tolerance)
+        p_now = out.p_cache.reshape(p, 2, 1)[:, 1]
+        if bool(available.any()):
+            terms["reuse"] = reuse_gate_loss(p_now[available], good[available])
+    elif out.p_cache is not None and use_reuse:
         # frame t's reuse label: where its key was in the student's cache, the cached feature
         # it would reuse (however old); elsewhere the previous frame's fresh feature (what a
         # reuse written one step before would give)
@@ -450,8 +481,11 @@ def train_step(
     if "full" in terms:
         stats["needs_full"] = float(needs_full.mean())
         stats["asks_full"] = float((out.p_full >= 0.5).float().mean())
-    if "reuse" in terms:
-        stats["good_reuse"] = float(good.mean())
+    if out.p_cache is not None and use_reuse:
+        if r.reuse == "latest":  # the labels of the frames where a plan was available
+            stats["good_reuse"] = float(good[available].mean()) if bool(available.any()) else 0.0
+        else:
+            stats["good_reuse"] = float(good.mean())
         stats["available"] = float(available.float().mean())
     return loss, stats
 
@@ -662,6 +696,7 @@ def _gather(policy: RoutedVLAPolicy, opts: DistillOptions, r: int, image_size: i
             policy.model.cache_slots,
             policy.config.d_model,
             policy.config.chunk_shape,
+            opts.perturb,
         )
         seed = opts.seed + 1000 * r + 100 * i
         t0 = time.perf_counter()
@@ -686,11 +721,12 @@ def _gather(policy: RoutedVLAPolicy, opts: DistillOptions, r: int, image_size: i
     return torch.cat(parts)
 
 
-def _make_gather_env(task, image_size, max_steps, slots, dim, chunk_shape):
+def _make_gather_env(task, image_size, max_steps, slots, dim, chunk_shape, perturb="none"):
     from ac2vla_rl.eval.success import make_eval_env
     from ac2vla_rl.transforms import CognitionCacheTransform
 
-    env = make_eval_env(task, image_size=image_size, max_steps=max_steps)
+    kw = {} if perturb in (None, "none") else {"perturb": perturb}
+    env = make_eval_env(task, image_size=image_size, max_steps=max_steps, **kw)
     env.append_transform(
         CognitionCacheTransform(slots=slots, feature_dim=dim, chunk_shape=chunk_shape)
     )

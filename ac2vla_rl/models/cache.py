@@ -55,7 +55,10 @@ __all__ = [
     "entry_lag",
     "fresh_entries",
     "hash_projection",
+    "latest_lookup",
+    "scene_change",
     "splitmix64",
+    "vision_code",
     "vision_hash",
     "vision_pool",
     "vision_pool_stats",
@@ -98,7 +101,9 @@ class CacheLookup(NamedTuple):
     """The cache key and lookup of a step (``B`` envs): ``key`` int64 ``[B, 2]``, ``hit`` bool
     ``[B]`` (the key is in the env's cache), ``z`` ``[B, d]`` (the stored feature where hit),
     ``slot`` ``[B]`` (its slot), ``chunk`` ``[B, H+1, A]`` (the chunk decoded with that feature)
-    and ``lag`` int64 ``[B]`` (the steps since it was computed; 0 on a miss)."""
+    and ``lag`` int64 ``[B]`` (the steps since it was computed; 0 on a miss); with
+    ``RoutingConfig.reuse="latest"``, ``hit`` means a plan is available and ``change`` says how
+    far the scene moved since it was made."""
 
     key: torch.Tensor
     hit: torch.Tensor
@@ -106,6 +111,9 @@ class CacheLookup(NamedTuple):
     slot: torch.Tensor
     chunk: torch.Tensor
     lag: torch.Tensor
+    #: ``reuse="latest"``: the share of vision-code bits changed since the found plan's frame
+    #: ``[B]`` (:func:`scene_change`); None with ``reuse="key"``
+    change: torch.Tensor | None = None
 
 
 class CacheState(NamedTuple):
@@ -252,7 +260,8 @@ def vision_hash(
     center: torch.Tensor | None = None,
     scale: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``Hash(v_bar)``: normalise, project, quantise to sign bits, hash; int64 ``[B]``.
+    """``Hash(v_bar)``: normalise, project, quantise to sign bits, hash; int64 ``[B]``
+    (``splitmix64`` of :func:`vision_code`).
 
     Args:
         v_bar: pooled vision features ``[B, d]``.
@@ -267,6 +276,28 @@ def vision_hash(
     tiny feature noise rarely changes the hash while different scenes do (rates measured in
     ``tests/test_router.py``).
     """
+    return splitmix64(vision_code(v_bar, projection, center, scale))
+
+
+def vision_code(
+    v_bar: torch.Tensor,
+    projection: torch.Tensor,
+    center: torch.Tensor | None = None,
+    scale: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The sign bits of :func:`vision_hash` before hashing: bit ``j`` of the int64 ``[B]`` code
+    is 1 where the normalised ``v_bar`` projects positively on column ``j`` of ``projection``
+    (``center`` and ``scale`` as there). Codes of two frames differ in as many bits as their
+    features fall on opposite sides of the projection planes (:func:`scene_change`).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import hash_projection, vision_code
+        >>> proj = hash_projection(8, 4)
+        >>> v = torch.randn(2, 8)
+        >>> bool((vision_code(v, proj) == vision_code(v * 3.0, proj)).all())  # scale-free
+        True
+    """
     x = v_bar.float()
     x = x - (x.mean(-1, keepdim=True) if center is None else center.to(x))
     if scale is not None:
@@ -274,8 +305,25 @@ def vision_hash(
     x = F.normalize(x, dim=-1)
     bits = (x @ projection.to(x)) > 0
     weights = 1 << torch.arange(bits.shape[-1], device=bits.device, dtype=torch.int64)
-    code = (bits.to(torch.int64) * weights).sum(-1)
-    return splitmix64(code)
+    return (bits.to(torch.int64) * weights).sum(-1)
+
+
+def scene_change(code: torch.Tensor, other: torch.Tensor, bits: int) -> torch.Tensor:
+    """The share of the ``bits`` sign bits in which two :func:`vision_code` codes differ, float
+    ``[B]`` in [0, 1]: 0 for the same side of every projection plane, about 0.5 for unrelated
+    scenes (the Hamming distance of the codes over ``bits``).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import scene_change
+        >>> scene_change(torch.tensor([0b1011, 5]), torch.tensor([0b0011, 5]), bits=4).tolist()
+        [0.25, 0.0]
+    """
+    x = torch.bitwise_xor(code, other)
+    ones = torch.zeros_like(x)
+    for j in range(int(bits)):
+        ones = ones + torch.bitwise_and(torch.bitwise_right_shift(x, j), 1)
+    return ones.float() / float(bits)
 
 
 def cache_key(
@@ -316,6 +364,36 @@ def cache_lookup(
     slot = torch.where(
         hit, match.to(torch.int8).argmax(-1), torch.full_like(hit, -1, dtype=torch.long)
     )
+    z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
+    return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
+
+
+def latest_lookup(
+    z: torch.Tensor, valid: torch.Tensor, age: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``C.Get`` of the last plan, whatever its key (``RoutingConfig.reuse="latest"``): the
+    valid entry written most recently (the lowest age) in each env's cache.
+
+    Args:
+        z: ``[B, K, d]`` cached features; valid: bool ``[B, K]`` (the entries a lookup may
+            return, e.g. :func:`fresh_entries`); age: int64 ``[B, K]``.
+
+    Returns:
+        ``(available bool [B], z [B, d] (zeros where none), slot int64 [B] (-1 where none))``,
+        as :func:`cache_lookup` returns them.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.cache import latest_lookup
+        >>> z = torch.arange(4.0).reshape(1, 2, 2)
+        >>> hit, z_hit, slot = latest_lookup(z, torch.tensor([[True, True]]), torch.tensor([[3, 1]]))
+        >>> hit.tolist(), z_hit.tolist(), slot.tolist()
+        ([True], [[2.0, 3.0]], [1])
+    """
+    hit = valid.any(-1)
+    big = torch.iinfo(torch.int64).max
+    newest = torch.where(valid, age, torch.full_like(age, big)).argmin(-1)
+    slot = torch.where(hit, newest, torch.full_like(newest, -1))
     z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
     return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
 

@@ -43,7 +43,7 @@ from ac2vla_rl.models.executor import Prune, run_backbone
 from ac2vla_rl.models.flops import fastv_backbone_flops
 from ac2vla_rl.models.layer_skip import bin_gate
 from ac2vla_rl.models.routable import RoutableBackbone, RoutableVLA
-from ac2vla_rl.models.router import cache_cue
+from ac2vla_rl.models.router import cache_cue, plan_cue
 from ac2vla_rl.models.routing import RoutingConfig
 
 __all__ = [
@@ -193,6 +193,8 @@ class RouterGates(GateSource):
                 cache.requests,
                 lookup.hit,
             )
+        if rc.plan_cue:  # the plan's age and the scene's change since (reuse="latest")
+            cue = torch.cat((cue, _plan_cue_of(lookup, routed.config.chunk_len, cue)), dim=-1)
         out = routed.route(V, E, text_mask, prev_action, step_count, cue)
         return Gates(out.p_cache, out.token_scores, out.layer_probs, cue, out.p_full)
 
@@ -201,6 +203,17 @@ class RouterGates(GateSource):
 
     def layer_mask(self, routed, probs, n):
         return routing_bin_gate(probs, routed.routing)
+
+
+def _plan_cue_of(lookup: CacheLookup | None, chunk_len: int, like: torch.Tensor) -> torch.Tensor:
+    """:func:`plan_cue` of a step's lookup (no plan available without a cache axis, or with a
+    key lookup that measures no change)."""
+    b = like.shape[0]
+    if lookup is None or lookup.change is None:
+        none = torch.zeros(b, dtype=torch.bool, device=like.device)
+        zero = torch.zeros(b, dtype=torch.long, device=like.device)
+        return plan_cue(zero, none, zero.float(), chunk_len)
+    return plan_cue(lookup.lag, lookup.hit, lookup.change, chunk_len)
 
 
 def routing_bin_gate(probs: torch.Tensor, routing: RoutingConfig) -> torch.Tensor:

@@ -61,6 +61,10 @@ from ac2vla_rl.models.cache import (
     entry_lag,
     fresh_entries,
     hash_projection,
+    latest_lookup,
+    quantize_delta_norm,
+    scene_change,
+    vision_code,
     vision_pool,
     vision_pool_stats,
 )
@@ -110,6 +114,8 @@ class RoutedStep(NamedTuple):
     step's key was in the cache, requested or not) and ``cached_z`` ``[B, d]`` (that entry's
     feature, zeros elsewhere), None when the cache axis is off (distillation labels reuse with
     them). ``p_full`` ``[B, 1]``: the token budget gate's probability (None without that head).
+    ``cached_chunk`` ``[B, H+1, A]``: with ``reuse="latest"``, the chunk a reuse executes from
+    this step (the last plan's, advanced by its age; None otherwise).
     """
 
     chunk: torch.Tensor
@@ -127,6 +133,7 @@ class RoutedStep(NamedTuple):
     available: torch.Tensor | None = None
     cached_z: torch.Tensor | None = None
     p_full: torch.Tensor | None = None
+    cached_chunk: torch.Tensor | None = None
 
     @classmethod
     def dense(
@@ -283,6 +290,12 @@ class RoutedVLA(nn.Module):
                 f"hit_chunk {routing.hit_chunk!r} needs a cache_max_age: without one a hit "
                 "refreshes its entry's age, so the steps since its z was computed are not known"
             )
+        if routing.reuse == "latest" and routing.cache_max_age >= cfg.chunk_len:
+            raise ValueError(
+                f"reuse='latest' executes the last plan's chunk, whose {cfg.chunk_len} actions "
+                f"last {cfg.chunk_len - 1} steps after the plan: cache_max_age must be in "
+                f"[1, {cfg.chunk_len - 1}], got {routing.cache_max_age}"
+            )
         if routing.tau_full < 1.0 and routing.prune_after > 0:
             raise ValueError(
                 f"tau_full {routing.tau_full} (the token budget gate) needs prune_after 0, got "
@@ -394,6 +407,9 @@ class RoutedVLA(nn.Module):
         """Lines 7-9: ``v_bar = MeanPool(V)``, ``k = (Quant(||Delta a||), Hash(v_bar))`` and
         ``C.Get(k)`` in each env's cache."""
         rc = self.router_config
+        valid = fresh_entries(cache.valid, cache.age, self.routing.cache_max_age)
+        if self.routing.reuse == "latest":
+            return self._latest_lookup(V, key_norm, cache, valid)
         key = cache_key(
             key_norm,
             vision_pool(V),
@@ -403,10 +419,25 @@ class RoutedVLA(nn.Module):
             center=self.hash_center,
             scale=self.hash_scale,
         )
-        valid = fresh_entries(cache.valid, cache.age, self.routing.cache_max_age)
         hit, z, slot = cache_lookup(cache.z, cache.key, valid, key)
         chunk = cache.chunk[torch.arange(slot.shape[0], device=slot.device), slot.clamp_min(0)]
         return CacheLookup(key, hit, z, slot, chunk, entry_lag(cache.age, slot))
+
+    def _latest_lookup(
+        self, V: torch.Tensor, key_norm: torch.Tensor, cache: CacheState, valid: torch.Tensor
+    ) -> CacheLookup:
+        """``reuse="latest"``: the last plan younger than ``cache_max_age``, whatever its key.
+        The key stores the unhashed vision code (:func:`vision_code`), so the next lookup can
+        say how far the scene moved since (:func:`scene_change`)."""
+        rc = self.router_config
+        q = quantize_delta_norm(key_norm.reshape(-1), rc.delta_bins, rc.delta_max_norm)
+        code = vision_code(vision_pool(V), self.hash_proj, self.hash_center, self.hash_scale)
+        key = torch.stack((q.to(torch.int64), code), dim=-1)
+        hit, z, slot = latest_lookup(cache.z, valid, cache.age)
+        rows = torch.arange(slot.shape[0], device=slot.device)
+        chunk = cache.chunk[rows, slot.clamp_min(0)]
+        change = scene_change(code, cache.key[rows, slot.clamp_min(0), 1], rc.hash_bits)
+        return CacheLookup(key, hit, z, slot, chunk, entry_lag(cache.age, slot), change)
 
     def backbone_z(
         self,
@@ -762,6 +793,9 @@ class RoutedVLA(nn.Module):
             available=None if look is None else look.hit[:, None],
             cached_z=None if look is None else look.z,
             p_full=None if g is None else g.p_full,
+            cached_chunk=None
+            if look is None or look.change is None
+            else shift_chunk(look.chunk, look.lag),
         )
 
     def _chunk_stride(
@@ -974,7 +1008,8 @@ class RoutedVLA(nn.Module):
             look.key,
             z,
             hit_slot=torch.where(hit, look.slot, torch.full_like(look.slot, -1)),
-            write=request & ~hit,
+            # "latest": every plan is stored (the next step may execute it); "key": requested ones
+            write=~hit if self.routing.reuse == "latest" else request & ~hit,
             refresh_hits=self.routing.cache_max_age is None,
             chunk=cache.chunk,
             new_chunk=chunk,

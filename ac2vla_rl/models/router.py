@@ -57,6 +57,8 @@ __all__ = [
     "full_budget_probability",
     "geometric_prior",
     "layer_gates",
+    "plan_cue",
+    "plan_cue_dim",
     "pool_text",
     "pool_vision",
     "spread_order",
@@ -114,6 +116,11 @@ class RouterConfig:
     budget_gate: bool = False
     #: initial bias of the budget head: sigmoid(-4) = 0.02, no step asks for every token at first
     budget_bias_init: float = -4.0
+    #: the plan cue (:func:`plan_cue`) after the cache cue: the age of the plan a reuse would
+    #: execute (one-hot over 0 .. chunk length) and how far the scene moved since it was made
+    #: (:func:`~ac2vla_rl.models.cache.scene_change`), for ``RoutingConfig.reuse="latest"``;
+    #: False for the routers before it
+    plan_cue: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -198,6 +205,34 @@ def cache_cue(
         rate = torch.where(req > 0, hits.reshape(-1).float() / req.clamp_min(1.0), zeros)
     probe = zeros if available is None else available.reshape(-1).float()
     return torch.cat((onehot, torch.stack((filled, rate, mean_age, probe), dim=-1)), dim=-1)
+
+
+def plan_cue_dim(chunk_len: int) -> int:
+    """Width of :func:`plan_cue` for chunks of ``chunk_len`` actions."""
+    return chunk_len + 2
+
+
+def plan_cue(
+    lag: torch.Tensor, available: torch.Tensor, change: torch.Tensor, chunk_len: int
+) -> torch.Tensor:
+    """The plan cue ``[B, chunk_len + 2]`` (``RouterConfig.plan_cue``): one-hot of the age of the
+    plan a reuse would execute (``lag`` int64 ``[B]``, the steps since it was made, clipped to
+    ``chunk_len``; all zeros where no plan is ``available``), and the share of the vision
+    code's bits that changed since that plan's frame (``change`` ``[B]``, 1 where none is
+    available).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.router import plan_cue
+        >>> plan_cue(torch.tensor([2, 0]), torch.tensor([True, False]),
+        ...          torch.tensor([0.25, 0.0]), chunk_len=3).tolist()
+        [[0.0, 0.0, 1.0, 0.0, 0.25], [0.0, 0.0, 0.0, 0.0, 1.0]]
+    """
+    onehot = F.one_hot(lag.reshape(-1).clamp(0, chunk_len), chunk_len + 1).float()
+    avail = available.reshape(-1, 1)
+    onehot = onehot * avail.float()
+    change = torch.where(avail[:, 0], change.reshape(-1).float(), torch.ones_like(change.float()))
+    return torch.cat((onehot, change[:, None]), dim=-1)
 
 
 def geometric_prior(grid: int) -> torch.Tensor:
@@ -316,7 +351,9 @@ class ActionPriorRouter(nn.Module):
         self.vla_config = vla_config
         self.config = cfg = RouterConfig() if config is None else config
         d, r = vla_config.d_model, cfg.hidden
-        self.cue_dim = cfg.delta_bins + 4
+        self.cue_dim = (
+            cfg.delta_bins + 4 + (plan_cue_dim(vla_config.chunk_len) if cfg.plan_cue else 0)
+        )
         self.psi_v = nn.Linear(d, r)
         self.psi_u = nn.Linear(d, r)
         n_in = 2

@@ -40,7 +40,7 @@ from typing import Any
 
 from ac2vla_rl.models.config import dataclass_from_dict
 
-__all__ = ["AXES", "HIT_CHUNKS", "METHODS", "RoutingConfig", "parse_axes"]
+__all__ = ["AXES", "HIT_CHUNKS", "METHODS", "REUSE_RULES", "RoutingConfig", "parse_axes"]
 
 #: the three ways of saving compute
 AXES = ("cache", "tokens", "layers")
@@ -57,6 +57,8 @@ METHODS: dict[str, tuple[str, ...]] = {
 TOKEN_WEIGHTINGS = ("none", "cells")
 #: a cache hit's action chunk (``RoutingConfig.hit_chunk``)
 HIT_CHUNKS = ("decode", "shift", "stored")
+#: what a cache hit reuses (``RoutingConfig.reuse``)
+REUSE_RULES = ("key", "latest")
 #: the methods whose gates come from a learned router
 ROUTER_METHODS = ("ac2", "visual-only")
 
@@ -176,6 +178,20 @@ class RoutingConfig:
             "decoded with that z, advanced; the head does not run)"
         },
     )
+    #: what a reuse request finds. ``"key"`` (the paper): a cached entry whose key
+    #: ``(Quant(||Delta a||), Hash(v_bar))`` equals this step's, so the hash decides whether a
+    #: request hits. ``"latest"``: the last plan, whatever its key, while it is younger than
+    #: ``cache_max_age`` (at most the chunk length), so the reuse gate alone decides between
+    #: executing the stored chunk (``hit_chunk="stored"``) and re-planning; every plan is
+    #: stored, and the router's cue tells it the plan's age and how far the scene moved since
+    #: (``RouterConfig.plan_cue``)
+    reuse: str = field(
+        default="key",
+        metadata={
+            "help": "what a reuse request finds: key (an entry with this step's cache key) or "
+            "latest (the last plan while younger than --cache-max-age; the gate decides)"
+        },
+    )
     #: the token axis prunes after this many backbone layers: they run on every vision token
     #: (and the layer gates still apply to them), then Compact and RoPEAlign keep the chosen
     #: tokens' hidden states for the remaining layers (0: the paper's pruning before the
@@ -275,6 +291,14 @@ class RoutingConfig:
             raise ValueError(
                 f"unknown hit_chunk {self.hit_chunk!r}; accepted: {', '.join(HIT_CHUNKS)}"
             )
+        if self.reuse not in REUSE_RULES:
+            raise ValueError(f"unknown reuse {self.reuse!r}; accepted: {', '.join(REUSE_RULES)}")
+        if self.reuse == "latest" and (self.hit_chunk == "decode" or self.cache_max_age is None):
+            raise ValueError(
+                "reuse='latest' executes the last plan's chunk: it needs hit_chunk 'stored' (or "
+                f"'shift') and a cache_max_age (at most the chunk length), got hit_chunk="
+                f"{self.hit_chunk!r}, cache_max_age={self.cache_max_age!r}"
+            )
         if not 0.0 <= self.tau_full <= 1.0:
             raise ValueError(f"tau_full must be in [0, 1] (1.0: never), got {self.tau_full}")
         if self.prune_after < 0:
@@ -322,12 +346,14 @@ class RoutingConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict (stored in router checkpoints); without ``keep_count`` when it is None, so
-        a config that does not set it has the dict (and checkpoint) it had before the field
-        existed."""
+        """Plain dict (stored in router checkpoints); without ``keep_count`` when it is None and
+        without ``reuse`` when it is ``"key"``, so a config that does not set them has the dict
+        (and checkpoint, and resume key) it had before the fields existed."""
         data = asdict(self)
         if data["keep_count"] is None:
             del data["keep_count"]
+        if data["reuse"] == "key":
+            del data["reuse"]
         return data
 
     @classmethod
