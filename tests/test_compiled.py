@@ -158,6 +158,7 @@ def test_compiled_path_is_not_used_with_gradients_on():
         {"mode": "routed", "cache_max_age": 2, "token_weighting": "cells"},
         {"mode": "routed", "cache_max_age": 2, "hit_chunk": "stored"},
         {"mode": "cache", "cache_max_age": 3, "hit_chunk": "shift"},
+        {"mode": "routed", "reuse": "latest", "cache_max_age": 3, "hit_chunk": "stored"},
         {"method": "fastv-style", "fastv_layer": 1},
         {"method": "visual-similarity-cache"},
     ],

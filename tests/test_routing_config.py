@@ -122,11 +122,12 @@ FIELDS = [f.name for f in dataclasses.fields(RoutingConfig)]
     "options",
     [{}, {"keep_ratio": 0.3, "tau_cache": 0.5, "method": "visual-only"}, {"mode": "tokens"}],
 )
-def test_to_dict_omits_an_unset_keep_count(options):
+def test_to_dict_omits_an_unset_keep_count_and_the_default_reuse(options):
     cfg = RoutingConfig(**options)
     data = cfg.to_dict()
-    assert list(data) == [name for name in FIELDS if name != "keep_count"]
-    assert data == {k: v for k, v in dataclasses.asdict(cfg).items() if k != "keep_count"}
+    new = ("keep_count", "reuse")  # fields added after routers were saved, at their defaults
+    assert list(data) == [name for name in FIELDS if name not in new]
+    assert data == {k: v for k, v in dataclasses.asdict(cfg).items() if k not in new}
     assert RoutingConfig.from_dict(data) == cfg
 
 
