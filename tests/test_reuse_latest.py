@@ -195,3 +195,41 @@ def test_latest_reuse_labels_compare_the_executed_plan_with_the_fresh_chunk(tmp_
     pairs[CHUNK_CACHED] = stored
     _, stats = train_step(policy, pairs, opts, torch.Generator().manual_seed(0))
     assert stats["good_reuse"] == 1.0
+
+
+@pytest.mark.parametrize(
+    "routing",
+    [
+        dict(mode="routed", tau_cache=0.0, cache_max_age=2, reuse="latest", hit_chunk="stored"),
+        dict(mode="routed", tau_cache=0.0, num_layers_skipped=1),
+        dict(mode="tokens", keep_ratio=0.4),
+    ],
+    ids=["latest", "key", "tokens"],
+)
+def test_expected_flops_share_with_hard_gates_is_the_counted_share(routing):
+    teacher = _teacher()
+    routed = _routed(teacher, **routing)
+    px = torch.randint(0, 256, (1, 3, 32, 32), dtype=torch.uint8)
+    outs = _episode(routed, [px] * 4)
+    dense = DenseVLAPolicy(teacher).step_flops(int(teacher.instruction_lengths(torch.tensor([0]))))
+    for o in outs:
+        p_reuse = o.hit.float() if "cache" in routed.axes else None
+        # a reuse runs no layer: its plan cost (every layer) has weight 0
+        layers = o.layer_mask.float() if "layers" in routed.axes and not o.hit.any() else None
+        share = routed.expected_flops_share(torch.tensor([[0]]), p_reuse, None, layers)
+        torch.testing.assert_close(share, o.flops.reshape(-1).double() / dense)
+
+
+def test_the_flops_target_holds_the_mean_share_and_reaches_the_reuse_gate():
+    from ac2vla_rl.distill.losses import flops_target_loss
+
+    share = torch.tensor([0.1, 0.5], requires_grad=True)
+    loss = flops_target_loss(share, 0.2)
+    torch.testing.assert_close(loss, torch.tensor(0.01))  # (0.3 - 0.2)^2: the mean, not each
+    teacher = _teacher()
+    routed = _routed(teacher, tau_cache=0.5, cache_max_age=8, **LATEST)
+    p = torch.tensor([[0.2], [0.9]], requires_grad=True)
+    share = routed.expected_flops_share(torch.tensor([[0], [0]]), p, None, None)
+    assert share[1] < share[0]  # reusing is cheaper
+    flops_target_loss(share, 0.05).backward()
+    assert (p.grad < 0).all()  # below the target only by reusing more

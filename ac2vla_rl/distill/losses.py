@@ -37,6 +37,7 @@ __all__ = [
     "budget_gate_loss",
     "budget_labels",
     "feature_distill_loss",
+    "flops_target_loss",
     "gripper_change_weights",
     "layer_budget_loss",
     "reuse_gate_loss",
@@ -68,6 +69,11 @@ class LossWeights:
     #: supervision of the token budget gate (binary cross-entropy; a router with that head)
     lambda_full: float = field(
         default=0.1, metadata={"help": "weight of the token budget gate's supervision"}
+    )
+    #: the mean FLOPs share held to DistillOptions.flops_target (flops_target_loss)
+    lambda_flops: float = field(
+        default=10.0,
+        metadata={"help": "weight of the FLOPs target (with --flops-target)"},
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -151,6 +157,14 @@ def layer_budget_loss(layer_probs: torch.Tensor, run_fraction: float) -> torch.T
     """``L_reg``'s layer budget: ``(mean_l p_l - r)^2`` per sample (``layer_probs`` ``[B, L]``,
     ``r`` the share of layers to execute), averaged."""
     return (layer_probs.mean(-1) - run_fraction).pow(2).mean()
+
+
+def flops_target_loss(share: torch.Tensor, target: float) -> torch.Tensor:
+    """The FLOPs budget on the mean (an addition to the paper's per-step budgets):
+    ``(mean_b share_b - target)^2`` of the steps' expected FLOPs shares ``[B]``
+    (:meth:`~ac2vla_rl.models.routed.RoutedVLA.expected_flops_share`), so that the router may
+    spend more on one step and less on another as long as the mean holds the target."""
+    return (share.float().mean() - float(target)).pow(2)
 
 
 def reuse_labels(

@@ -62,6 +62,7 @@ from ac2vla_rl.distill.losses import (
     budget_gate_loss,
     budget_labels,
     feature_distill_loss,
+    flops_target_loss,
     gripper_change_weights,
     layer_budget_loss,
     reuse_gate_loss,
@@ -134,6 +135,13 @@ class DistillOptions:
         metadata={
             "help": "reuse is good when the cached z moves the teacher's chunk by less than "
             "this (mean absolute action difference)"
+        },
+    )
+    flops_target: float | None = field(
+        default=None,
+        metadata={
+            "help": "hold the mean expected FLOPs share of the gathered frames to this "
+            "(lambda_flops; none: off), so the router spends per step as each needs"
         },
     )
     reuse_actions: int = field(
@@ -250,6 +258,8 @@ class DistillOptions:
             raise ValueError("train_only 'budget' needs budget_gate (the head it trains)")
         if self.budget_tolerance <= 0:
             raise ValueError(f"budget_tolerance must be > 0, got {self.budget_tolerance}")
+        if self.flops_target is not None and not 0.0 < self.flops_target <= 1.0:
+            raise ValueError(f"flops_target must be in (0, 1] or None, got {self.flops_target}")
         if self.reuse_actions < 1:
             raise ValueError(f"reuse_actions must be >= 1, got {self.reuse_actions}")
         if not self.routing.uses_router:
@@ -466,6 +476,10 @@ def train_step(
         )
         good = reuse_labels(chunk_reused, chunks[:, 1], opts.reuse_tolerance)
         terms["reuse"] = reuse_gate_loss(out.p_cache.reshape(p, 2, 1)[:, 1], good)
+    share = None
+    if opts.flops_target is not None:
+        share = _expected_share(routed, frames, out, policy.ddim_steps)
+        terms["flops"] = flops_target_loss(share, opts.flops_target)
     if out.p_full is not None:
         needs_full = budget_labels(out.z, z_tea, opts.budget_tolerance)
         terms["full"] = budget_gate_loss(out.p_full, needs_full)
@@ -478,6 +492,8 @@ def train_step(
     loss = total_loss(terms, opts.weights)
     stats = {k: float(v.detach()) for k, v in terms.items()}
     stats["loss"] = float(loss.detach())
+    if share is not None:
+        stats["flops_share"] = float(share.detach().mean())
     if "full" in terms:
         stats["needs_full"] = float(needs_full.mean())
         stats["asks_full"] = float((out.p_full >= 0.5).float().mean())
@@ -488,6 +504,19 @@ def train_step(
             stats["good_reuse"] = float(good.mean())
         stats["available"] = float(available.float().mean())
     return loss, stats
+
+
+def _expected_share(routed, frames: TensorDictBase, out, ddim_steps: int | None) -> torch.Tensor:
+    """The frames' expected FLOPs shares under the student's gates: a reuse where one was
+    possible (the recorded lookup found a plan or key) with the reuse gate's probability."""
+    p_reuse = None
+    if out.p_cache is not None:
+        available = frames[CACHE_AVAILABLE].reshape(-1, 1).to(out.p_cache.dtype)
+        p_reuse = out.p_cache * available
+    p_full = out.p_full if routed.routing.tau_full < 1.0 else None
+    return routed.expected_flops_share(
+        frames["task_id"].reshape(-1, 1), p_reuse, p_full, out.layer_probs, ddim_steps
+    )
 
 
 def _keep_share(routing: RoutingConfig, cfg) -> float:
@@ -539,6 +568,10 @@ def _checkpoint(path: Path, policy, optimizer, step: int, round_done: int, opts,
 
 def _check_resume(saved: dict[str, Any], opts: DistillOptions, path: Path) -> None:
     mine, theirs = opts.to_dict(), dict(saved)
+    try:  # an option added since the run was saved counts at its default
+        theirs = DistillOptions.from_dict(theirs).to_dict()
+    except (TypeError, ValueError, KeyError):
+        pass
     diff = sorted(k for k in mine if k not in _RESUMABLE and mine[k] != theirs.get(k))
     if diff:
         raise ValueError(

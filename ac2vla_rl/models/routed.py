@@ -380,6 +380,54 @@ class RoutedVLA(nn.Module):
         return self._fixed_flops_cache[ddim_steps]
 
     # -- Algorithm 1's parts ------------------------------------------------------------
+    def expected_flops_share(
+        self,
+        task_id: torch.Tensor,
+        p_reuse: torch.Tensor | None,
+        p_full: torch.Tensor | None,
+        layer_probs: torch.Tensor | None,
+        ddim_steps: int | None = None,
+    ) -> torch.Tensor:
+        """A step's FLOPs share of the dense step's, in expectation under the router's gates,
+        float ``[B]``, differentiable in them (the FLOPs target of distillation).
+
+        ``p_reuse`` ``[B, 1]`` is the probability that the step reuses (the reuse gate's where
+        a reuse is possible, 0 elsewhere; None: the cache axis is off); a re-plan keeps every
+        vision token with probability ``p_full`` ``[B, 1]`` (None: the ``keep_ratio`` top-k
+        when the token axis is on) and runs each layer with its ``layer_probs`` ``[B, L]``
+        (None: every layer). The costs are those :meth:`step` counts: the fixed part (vision,
+        instruction, router, hash, head), the backbone per layer from the teacher's cost model,
+        and on a reuse no proprio token and, with ``hit_chunk="stored"``, no head.
+        """
+        t, cfg, r = self.teacher, self.config, self.routing
+        dev = task_id.device
+        n_text = t.instruction_lengths(task_id).to(dev).double()
+        others = n_text + 2  # the instruction, the proprio and the readout tokens
+        full = t.backbone.block_flops(others + cfg.n_vision)
+        per_layer = full
+        if "tokens" in self.axes:
+            kept = t.backbone.block_flops(others + keep_count(cfg.n_vision, r.keep))
+            per_layer = (
+                kept
+                if p_full is None
+                else p_full.reshape(-1) * full + (1 - p_full.reshape(-1)) * kept
+            )
+        layers = cfg.n_layers if layer_probs is None else layer_probs.sum(-1).double()
+        fixed = self._fixed_flops(ddim_steps)
+        plan = fixed + per_layer * layers
+        head = head_flops(cfg, 1, ddim_steps)
+        dense = (
+            vision_flops(cfg)
+            + other_flops(cfg)
+            + head
+            + t.backbone.block_flops(others + cfg.n_vision) * cfg.n_layers
+        )
+        if p_reuse is None or "cache" not in self.axes:
+            return plan / dense
+        hit = fixed - proprio_token_flops(cfg) - (head if r.hit_chunk == "stored" else 0.0)
+        q = p_reuse.reshape(-1).double()
+        return (q * hit + (1 - q) * plan) / dense
+
     def route(
         self,
         V: torch.Tensor,
