@@ -277,14 +277,32 @@ class RoutingConfig:
                 f"unknown token_weighting {self.token_weighting!r}; accepted: "
                 f"{', '.join(TOKEN_WEIGHTINGS)}"
             )
-        if not 0.0 <= self.tau_cache <= 1.0:
-            raise ValueError(f"tau_cache must be in [0, 1], got {self.tau_cache}")
+        self._check_cache()
         if not 0.0 <= self.layer_threshold <= 1.0:
             raise ValueError(f"layer_threshold must be in [0, 1], got {self.layer_threshold}")
         for name in ("max_layers_skipped", "num_layers_skipped"):
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"{name} must be >= 0 or None, got {value}")
+        if not 0.0 <= self.tau_full <= 1.0:
+            raise ValueError(f"tau_full must be in [0, 1] (1.0: never), got {self.tau_full}")
+        if self.prune_after < 0:
+            raise ValueError(f"prune_after must be >= 0, got {self.prune_after}")
+        if self.fastv_layer < 0:
+            raise ValueError(f"fastv_layer must be >= 0, got {self.fastv_layer}")
+        if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
+            raise ValueError(
+                f"stride must be an int >= 1 (1: plan every step), got {self.stride!r}"
+            )
+        if not 1 <= self.similarity_bits <= 62:
+            raise ValueError(f"similarity_bits must be in [1, 62], got {self.similarity_bits}")
+        if self.static_drop is not None:
+            self.static_drop = [int(i) for i in self.static_drop]
+
+    def _check_cache(self) -> None:
+        """The cache axis's options (part of ``__post_init__``)."""
+        if not 0.0 <= self.tau_cache <= 1.0:
+            raise ValueError(f"tau_cache must be in [0, 1], got {self.tau_cache}")
         if self.cache_max_age is not None and self.cache_max_age < 1:
             raise ValueError(f"cache_max_age must be >= 1 or None, got {self.cache_max_age}")
         if self.hit_chunk not in HIT_CHUNKS:
@@ -296,25 +314,11 @@ class RoutingConfig:
         if self.reuse == "latest" and (self.hit_chunk == "decode" or self.cache_max_age is None):
             raise ValueError(
                 "reuse='latest' executes the last plan's chunk: it needs hit_chunk 'stored' (or "
-                f"'shift') and a cache_max_age (at most the chunk length), got hit_chunk="
+                f"'shift') and a cache_max_age (below the chunk length), got hit_chunk="
                 f"{self.hit_chunk!r}, cache_max_age={self.cache_max_age!r}"
             )
-        if not 0.0 <= self.tau_full <= 1.0:
-            raise ValueError(f"tau_full must be in [0, 1] (1.0: never), got {self.tau_full}")
-        if self.prune_after < 0:
-            raise ValueError(f"prune_after must be >= 0, got {self.prune_after}")
         if self.cache_slots < 1:
             raise ValueError(f"cache_slots must be >= 1, got {self.cache_slots}")
-        if self.fastv_layer < 0:
-            raise ValueError(f"fastv_layer must be >= 0, got {self.fastv_layer}")
-        if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
-            raise ValueError(
-                f"stride must be an int >= 1 (1: plan every step), got {self.stride!r}"
-            )
-        if not 1 <= self.similarity_bits <= 62:
-            raise ValueError(f"similarity_bits must be in [1, 62], got {self.similarity_bits}")
-        if self.static_drop is not None:
-            self.static_drop = [int(i) for i in self.static_drop]
 
     @property
     def axes(self) -> frozenset[str]:
