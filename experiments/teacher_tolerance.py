@@ -10,7 +10,8 @@ processes. Run from the repository root::
                    v2=ac2vla_rl/checkpoints/dense_teacher_v2.pt
 
 Settings (``--settings`` picks some; the flags each passes to ``python -m
-ac2vla_rl.eval.evaluate``):
+ac2vla_rl.eval.evaluate``; every one but ``dense`` passes ``--router none``, so that no
+teacher's shipped router brings its routing options and all run at the defaults):
 
 - ``dense``: the teacher as it is;
 - ``tokens-0.4``: 40% of the vision tokens kept on every step (``--mode tokens --keep-ratio 0.4
@@ -49,8 +50,10 @@ SETTINGS: dict[str, list[str]] = {
     "tokens-0.4-cells": ["--mode", "tokens", "--keep-ratio", "0.4", "--router", "none"]
     + ["--token-weighting", "cells"],
     "layers-2": ["--mode", "layers", "--num-layers-skipped", "2", "--router", "none"],
-    "fastv-0.4": ["--method", "fastv-style", "--mode", "tokens", "--keep-ratio", "0.4"],
-    "static-3-4": ["--method", "static-layer-drop", "--mode", "layers", "--static-drop", "3", "4"],
+    "fastv-0.4": ["--method", "fastv-style", "--mode", "tokens", "--keep-ratio", "0.4"]
+    + ["--router", "none"],
+    "static-3-4": ["--method", "static-layer-drop", "--mode", "layers", "--static-drop", "3", "4"]
+    + ["--router", "none"],
 }
 
 
