@@ -521,6 +521,7 @@ def test_the_readme_shows_the_headline_rows_and_says_when_a_simpler_method_wins(
         "ac2": row(0.70, 0.25),
         "fastv-style": row(0.31, 0.66),
         "chunk-stride-8": row(0.77, 0.13),
+        "ac2-no-layers": row(0.9, 0.2),  # an ablation: not a rival
     }
     results = {
         "methods": methods,
@@ -533,13 +534,17 @@ def test_the_readme_shows_the_headline_rows_and_says_when_a_simpler_method_wins(
     }
     text = readme_table(results)
     assert "| ac2 |" in text and "| chunk-stride-8 |" in text and "fastv-style" not in text
-    assert "All 4 methods" in text
+    assert "All 5 methods" in text
     verdict = simplest_winner(results)
-    assert "chunk-stride-8 on the standard suite (77%, ac2 70%)" in verdict
-    assert "ac2 on the perturbed suite (50%, ac2 50%)" in verdict
-    assert verdict.endswith("a simpler method wins.")
+    assert "chunk-stride-8 beats ac2 on the standard suite (77% against 70%)" in verdict
+    assert "ac2 leads on the perturbed suite (50%; the best other, chunk-stride-8, 30%)" in verdict
+    assert verdict.endswith("A simpler method wins.")
+    results["perturbed"]["chunk-stride-8"] = row(0.5, 0.13)
+    assert "ac2 and chunk-stride-8 are level on the perturbed suite (50%)" in simplest_winner(
+        results
+    )
     methods["chunk-stride-8"] = row(0.6, 0.13)
-    assert simplest_winner(results).endswith("ac2 is the most successful method on every suite.")
+    assert simplest_winner(results).endswith("No simpler method beats ac2.")
     assert simplest_winner({"methods": {"dense": row(0.8, 1.0)}}) == ""
 
 
@@ -562,3 +567,5 @@ def test_the_readme_names_the_machine_of_each_latency_group(tmp_path):
     assert "EPYC, 2 cores, torch 2.16 (chunk-stride, beside its own dense run)" in text
     assert "report box" not in text
     assert "Machine: report box" in readme_table({"machine": {"cpu": "report box"}})
+    one = readme_table({"latency_machines": {"methods": [a], "chunk-stride": [a]}})
+    assert "Speed-ups measured on Xeon, 2 cores, torch 2.15 (every method)." in one

@@ -353,6 +353,9 @@ def _perturbed_lines(results: Mapping[str, Any], tasks: Sequence[str]) -> list[s
         pert,
         tasks,
     )
+    lines += per_task_lines(
+        pert, tasks, [n for n in pert if n == "dense" or n.startswith("chunk-stride")]
+    )
     disturb = results.get("perturbation") or {}
     if disturb:
         lines += [
@@ -369,6 +372,42 @@ def _perturbed_lines(results: Mapping[str, Any], tasks: Sequence[str]) -> list[s
     return lines
 
 
+def per_task_lines(
+    methods: Mapping[str, Any], tasks: Sequence[str], rows: Sequence[str]
+) -> list[str]:
+    """Per task, for the methods ``rows``: success with its Wilson 95% interval and the paired
+    difference against dense on the same episodes (points, 95% CI); [] when none is stored.
+
+    Examples:
+        >>> from ac2vla_rl.eval.suite.tables import per_task_lines
+        >>> task = {"success": 0.5, "success_ci": [0.3, 0.7],
+        ...         "paired_vs_dense": {"diff": -0.1, "ci95": [-0.2, 0.0]}}
+        >>> per_task_lines({"cs": {"per_task": {"Lift": task}}}, ["Lift"], ["cs"])[-1]
+        '| cs | 50% (30-70%), -10 (-20 to +0) |'
+    """
+    rows = [r for r in rows if r in methods]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Per task (success, 95% CI, and the paired difference against dense in points, 95% CI):",
+        "",
+        "| method | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
+    for name in rows:
+        cells = []
+        for t in tasks:
+            m = methods[name]["per_task"][t]
+            lo, hi = m["success_ci"]
+            cell = f"{_pct(m['success'])} ({100 * lo:.0f}-{100 * hi:.0f}%)"
+            if name != "dense":
+                cell += f", {_diff(m.get('paired_vs_dense'))}"
+            cells.append(cell)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _sweeps_lines(results: Mapping[str, Any]) -> list[str]:
     """The sweeps of both suites (Table 5)."""
     ep = results.get("episodes", {})
@@ -382,6 +421,10 @@ def _sweeps_lines(results: Mapping[str, Any]) -> list[str]:
         lines += _sweep_lines(
             f"### Sweep of {axis} on the perturbed suite (seeds {sw[0]}-{sw[1]})", axis, rows
         )
+        if rows and all("per_task" in r for r in rows):
+            named = {f"{axis}={r['value']}": r for r in rows}
+            tasks = list(rows[0]["per_task"])
+            lines += per_task_lines(named, tasks, list(named))
     return lines
 
 
@@ -498,20 +541,23 @@ def _machines_line(results: Mapping[str, Any]) -> str:
     ]
     if not parts:
         return f"Machine: {_machine_text(results.get('machine', {}))}."
+    every = [m for ms in groups.values() for m in (ms or [])]
+    if len(parts) > 1 and all(m == every[0] for m in every):  # one machine timed every group
+        return f"Speed-ups measured on {_machine_text(every[0])} (every method)."
     return "Speed-ups measured on " + " and ".join(parts) + "."
 
 
 def simplest_winner(results: Mapping[str, Any], method: str = "ac2") -> str:
-    """One generated sentence: per suite, the most successful method at no more than
-    ``method``'s FLOPs share (the standard suite's shares), and whether a simpler one wins
-    ("" when ``method`` is not stored).
+    """One generated sentence: per suite, ``method`` against the most successful other method
+    (not one of its ablations, ``<method>-...``) at no more than its FLOPs share (the standard suite's shares), on the point estimates, and
+    whether a simpler one wins ("" when ``method`` is not stored).
 
     Examples:
         >>> from ac2vla_rl.eval.suite.tables import simplest_winner
         >>> rows = {"ac2": {"success": 0.7, "flops_share": 0.25},
         ...         "chunk-stride-8": {"success": 0.77, "flops_share": 0.13}}
-        >>> simplest_winner({"methods": rows})
-        "At no more than ac2's FLOPs share (25.0%), the most successful method is chunk-stride-8 on the standard suite (77%, ac2 70%): a simpler method wins."
+        >>> simplest_winner({"methods": rows, "perturbed": {**rows, "ac2": {"success": 0.77}}})
+        "At no more than ac2's FLOPs share (25.0%): chunk-stride-8 beats ac2 on the standard suite (77% against 70%); ac2 and chunk-stride-8 are level on the perturbed suite (77%). A simpler method wins."
     """
     methods = results.get("methods", {})
     if method not in methods:
@@ -521,20 +567,34 @@ def simplest_winner(results: Mapping[str, Any], method: str = "ac2") -> str:
     for suite, rows in (("standard", methods), ("perturbed", results.get("perturbed", {}))):
         if method not in rows:
             continue
-        cheap = [k for k in rows if (methods.get(k, {}).get("flops_share") or 1.0) <= share + 1e-9]
-        best = max(cheap, key=lambda k: (rows[k]["success"], k == method))
-        wins |= best != method
-        parts.append(
-            f"{best} on the {suite} suite ({_pct(rows[best]['success'])}, "
-            f"{method} {_pct(rows[method]['success'])})"
-        )
-    verdict = "a simpler method wins" if wins else f"{method} is"
+        cheap = [
+            k
+            for k in rows
+            if k != method
+            and not k.startswith(f"{method}-")  # its own ablations are not other methods
+            and (methods.get(k, {}).get("flops_share") or 1.0) <= share + 1e-9
+        ]
+        ours = rows[method]["success"]
+        if not cheap:
+            parts.append(f"{method} has no rival on the {suite} suite")
+            continue
+        best = max(cheap, key=lambda k: rows[k]["success"])
+        theirs = rows[best]["success"]
+        if round(theirs, 6) > round(ours, 6):
+            wins = True
+            parts.append(
+                f"{best} beats {method} on the {suite} suite ({_pct(theirs)} against {_pct(ours)})"
+            )
+        elif round(theirs, 6) == round(ours, 6):
+            parts.append(f"{method} and {best} are level on the {suite} suite ({_pct(ours)})")
+        else:
+            parts.append(
+                f"{method} leads on the {suite} suite ({_pct(ours)}; the best other, {best}, "
+                f"{_pct(theirs)})"
+            )
+    verdict = "A simpler method wins." if wins else f"No simpler method beats {method}."
     return (
-        f"At no more than {method}'s FLOPs share ({_pct(share, 1)}), the most successful "
-        f"method is {' and '.join(parts)}: {verdict}."
-        if wins
-        else f"At no more than {method}'s FLOPs share ({_pct(share, 1)}), {method} is the most "
-        "successful method on every suite."
+        f"At no more than {method}'s FLOPs share ({_pct(share, 1)}): {'; '.join(parts)}. {verdict}"
     )
 
 
