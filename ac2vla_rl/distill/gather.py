@@ -40,7 +40,7 @@ from torchrl.data import LazyMemmapStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SliceSampler
 
 from ac2vla_rl.models.cache import quantize_delta_norm
-from ac2vla_rl.models.router import cache_cue, plan_cue
+from ac2vla_rl.models.router import cache_cue, no_plan_cue
 from ac2vla_rl.policy.base import episode_starts, flatten_observation
 from ac2vla_rl.policy.routed import RoutedVLAPolicy
 
@@ -190,10 +190,7 @@ def empty_cue(delta_bin: torch.Tensor, rc: Any, chunk_len: int) -> torch.Tensor:
     cue = cache_cue(delta_bin, rc.delta_bins, None, None, None, None, None)
     if not rc.plan_cue:
         return cue
-    b = cue.shape[0]
-    none = torch.zeros(b, dtype=torch.bool, device=cue.device)
-    zero = torch.zeros(b, dtype=torch.long, device=cue.device)
-    return torch.cat((cue, plan_cue(zero, none, zero.float(), chunk_len)), dim=-1)
+    return torch.cat((cue, no_plan_cue(cue.shape[0], chunk_len, cue.device)), dim=-1)
 
 
 def gather_round(

@@ -319,11 +319,9 @@ def scene_change(code: torch.Tensor, other: torch.Tensor, bits: int) -> torch.Te
         >>> scene_change(torch.tensor([0b1011, 5]), torch.tensor([0b0011, 5]), bits=4).tolist()
         [0.25, 0.0]
     """
-    x = torch.bitwise_xor(code, other)
-    ones = torch.zeros_like(x)
-    for j in range(int(bits)):
-        ones = ones + torch.bitwise_and(torch.bitwise_right_shift(x, j), 1)
-    return ones.float() / float(bits)
+    x = torch.bitwise_xor(code, other)[..., None]
+    shifts = torch.arange(int(bits), device=x.device, dtype=x.dtype)
+    return torch.bitwise_and(torch.bitwise_right_shift(x, shifts), 1).sum(-1).float() / float(bits)
 
 
 def cache_key(
@@ -364,8 +362,13 @@ def cache_lookup(
     slot = torch.where(
         hit, match.to(torch.int8).argmax(-1), torch.full_like(hit, -1, dtype=torch.long)
     )
+    return hit, _slot_feature(z, hit, slot), slot
+
+
+def _slot_feature(z: torch.Tensor, hit: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+    """Each env's feature in ``slot`` ``[B]`` of ``z`` ``[B, K, d]``, zeros where not ``hit``."""
     z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
-    return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
+    return torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit))
 
 
 def latest_lookup(
@@ -394,8 +397,7 @@ def latest_lookup(
     big = torch.iinfo(torch.int64).max
     newest = torch.where(valid, age, torch.full_like(age, big)).argmin(-1)
     slot = torch.where(hit, newest, torch.full_like(newest, -1))
-    z_hit = z.gather(1, slot.clamp_min(0)[:, None, None].expand(-1, 1, z.shape[-1]))[:, 0]
-    return hit, torch.where(hit[:, None], z_hit, torch.zeros_like(z_hit)), slot
+    return hit, _slot_feature(z, hit, slot), slot
 
 
 def entry_lag(age: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:

@@ -43,7 +43,7 @@ from ac2vla_rl.models.executor import Prune, run_backbone
 from ac2vla_rl.models.flops import fastv_backbone_flops
 from ac2vla_rl.models.layer_skip import bin_gate
 from ac2vla_rl.models.routable import RoutableBackbone, RoutableVLA
-from ac2vla_rl.models.router import cache_cue, plan_cue
+from ac2vla_rl.models.router import cache_cue, no_plan_cue, plan_cue
 from ac2vla_rl.models.routing import RoutingConfig
 
 __all__ = [
@@ -208,11 +208,8 @@ class RouterGates(GateSource):
 def _plan_cue_of(lookup: CacheLookup | None, chunk_len: int, like: torch.Tensor) -> torch.Tensor:
     """:func:`plan_cue` of a step's lookup (no plan available without a cache axis, or with a
     key lookup that measures no change)."""
-    b = like.shape[0]
     if lookup is None or lookup.change is None:
-        none = torch.zeros(b, dtype=torch.bool, device=like.device)
-        zero = torch.zeros(b, dtype=torch.long, device=like.device)
-        return plan_cue(zero, none, zero.float(), chunk_len)
+        return no_plan_cue(like.shape[0], chunk_len, like.device)
     return plan_cue(lookup.lag, lookup.hit, lookup.change, chunk_len)
 
 

@@ -57,6 +57,7 @@ __all__ = [
     "full_budget_probability",
     "geometric_prior",
     "layer_gates",
+    "no_plan_cue",
     "plan_cue",
     "plan_cue_dim",
     "pool_text",
@@ -233,6 +234,13 @@ def plan_cue(
     onehot = onehot * avail.float()
     change = torch.where(avail[:, 0], change.reshape(-1).float(), torch.ones_like(change.float()))
     return torch.cat((onehot, change[:, None]), dim=-1)
+
+
+def no_plan_cue(batch: int, chunk_len: int, device: Any = None) -> torch.Tensor:
+    """:func:`plan_cue` where no plan is available (no cache, or an empty one)."""
+    none = torch.zeros(batch, dtype=torch.bool, device=device)
+    zero = torch.zeros(batch, dtype=torch.long, device=device)
+    return plan_cue(zero, none, zero.float(), chunk_len)
 
 
 def geometric_prior(grid: int) -> torch.Tensor:
