@@ -31,7 +31,7 @@ import math
 import random
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import MISSING, asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,13 @@ from tensordict import TensorDict, TensorDictBase
 
 from ac2vla_rl.models.checkpoint import load_checkpoint, save_checkpoint
 from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
-from ac2vla_rl.models.vla import TOKEN_KEEP_DRAWS, DenseVLA, check_layer_drop, check_token_drop
+from ac2vla_rl.models.vla import (
+    LAYER_DROP_SCHEDULES,
+    TOKEN_KEEP_DRAWS,
+    DenseVLA,
+    check_layer_drop,
+    check_token_drop,
+)
 from ac2vla_rl.policy.dense import load_dense_vla
 
 __all__ = [
@@ -52,6 +58,7 @@ __all__ = [
     "END_KEY",
     "EPISODE_KEYS",
     "chunk_indices",
+    "grow_vision_mixer",
     "options_from_dict",
     "random_shift",
     "step_generator",
@@ -335,6 +342,12 @@ class BCOptions:
         "layer_drop * l / (L - 1) (the last block: layer_drop), through the residual-skip path "
         "the router's layer skipping uses, so the teacher tolerates skipped layers (0: off)",
     )
+    layer_drop_schedule: str = _option(
+        "linear",
+        "how --layer-drop spreads over the blocks: linear (0 at the first block, layer_drop at "
+        "the last, the first recipe) or uniform (layer_drop at every block, so that any blocks "
+        "a router picks were skipped in training)",
+    )
     task_weights: list[float] | None = _option(
         None,
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
@@ -446,6 +459,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "token_keep_draw",
         "token_weighting",
         "layer_drop",
+        "layer_drop_schedule",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -599,6 +613,11 @@ def _train_steps(
             f"token_keep_draw must be one of {', '.join(TOKEN_KEEP_DRAWS)}, got "
             f"{opts.token_keep_draw!r}"
         )
+    if opts.layer_drop_schedule not in LAYER_DROP_SCHEDULES:
+        raise ValueError(
+            f"layer_drop_schedule must be one of {', '.join(LAYER_DROP_SCHEDULES)}, got "
+            f"{opts.layer_drop_schedule!r}"
+        )
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
@@ -631,6 +650,7 @@ def _train_steps(
                 token_keep=tuple(opts.token_keep),
                 token_keep_draw=opts.token_keep_draw,
                 layer_drop=opts.layer_drop,
+                layer_drop_schedule=opts.layer_drop_schedule,
                 cells=opts.token_weighting == "cells",
             )
         opt.zero_grad(set_to_none=True)
@@ -663,12 +683,48 @@ def _train_steps(
 def _warm_start(path: str, config: VLAConfig | None) -> DenseVLA:
     """The model of a policy or trainer checkpoint (its own config; a different one raises)."""
     model = load_dense_vla(path)
-    if config is not None and config != model.config:
-        raise ValueError(
-            f"cannot warm-start from {path!r}: its VLAConfig differs from the one given "
-            "(pass config=None to take the checkpoint's)"
-        )
-    return model
+    if config is None or config == model.config:
+        return model
+    if _grows_mixer(model.config, config):
+        return grow_vision_mixer(model, config.vision_mixer, config.vision_mixer_kernel)
+    raise ValueError(
+        f"cannot warm-start from {path!r}: its VLAConfig differs from the one given in more "
+        "than vision_mixer (grown from 0 on a warm start) (pass config=None to take the "
+        "checkpoint's)"
+    )
+
+
+def _grows_mixer(old: VLAConfig, new: VLAConfig) -> bool:
+    """Whether ``new`` is ``old`` with token-mixing blocks added to a mixer-free encoder."""
+    later = {"vision_mixer": new.vision_mixer, "vision_mixer_kernel": new.vision_mixer_kernel}
+    return old.vision_mixer == 0 and new.vision_mixer > 0 and new == replace(old, **later)
+
+
+def grow_vision_mixer(model: DenseVLA, blocks: int, kernel: int = 5) -> DenseVLA:
+    """``model`` (no token mixing) with ``blocks`` fresh :class:`~ac2vla_rl.models.vision.
+    TokenMixer` blocks added to its vision encoder; they start as the identity, so the new
+    model computes what ``model`` computes until it is trained.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.bc import grow_vision_mixer
+        >>> from ac2vla_rl.models import DenseVLA, VLAConfig
+        >>> vla = DenseVLA(VLAConfig(d_model=32, n_heads=2, n_layers=2))
+        >>> grown = grow_vision_mixer(vla, 2)
+        >>> px = torch.zeros(1, 3, 84, 84, dtype=torch.uint8)
+        >>> grown.config.vision_mixer, torch.equal(grown.encode_vision(px), vla.encode_vision(px))
+        (2, True)
+    """
+    if model.config.vision_mixer:
+        raise ValueError(f"the model has {model.config.vision_mixer} mixing blocks already")
+    config = replace(model.config, vision_mixer=blocks, vision_mixer_kernel=kernel)
+    grown = DenseVLA(config, embed_text=False)
+    p = next(model.parameters())
+    grown.to(device=p.device, dtype=p.dtype)
+    missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("vision.mixer.") for k in missing):
+        raise RuntimeError(f"unexpected keys growing the mixer: {missing} {unexpected}")
+    return grown
 
 
 def _frame_weights(dataset: BCDataset, task_weights: Sequence[float] | None) -> torch.Tensor | None:

@@ -59,7 +59,12 @@ class PretrainArgs:
         metadata={"help": "frames sampled to calibrate the cache hash (vision_pool_stats)"},
     )
     model: str = field(
-        default="{}", metadata={"help": "VLAConfig overrides as JSON, e.g. '{\"n_layers\": 6}'"}
+        default="{}",
+        metadata={
+            "help": "VLAConfig overrides as JSON, e.g. '{\"n_layers\": 6}'; with --init-from "
+            "they apply to its config and may only add token mixing, e.g. "
+            "'{\"vision_mixer\": 2}' (new blocks start as the identity)"
+        },
     )
     bc: BCOptions = field(
         default_factory=BCOptions,
@@ -88,10 +93,12 @@ def main(argv: list[str] | None = None) -> None:
     from ac2vla_rl.demos import load_demos
 
     overrides = json.loads(args.model)
-    if options.init_from is not None and not overrides:
-        config = None  # the warm-start checkpoint's own config
+    if options.init_from is not None:
+        # the warm-start checkpoint's own config; overrides may only add token mixing
         saved = load_checkpoint(options.init_from, "teacher")
-        chunk_len = VLAConfig.from_dict(dict(saved["config"])).chunk_len
+        config = VLAConfig.from_dict({**dict(saved["config"]), **overrides})
+        chunk_len = config.chunk_len
+        config = config if overrides else None
     else:
         config = VLAConfig(text_encoder=args.text_encoder, **overrides)
         chunk_len = config.chunk_len

@@ -44,7 +44,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["VLAConfig", "dataclass_from_dict"]
+__all__ = ["LATER_FIELDS", "VLAConfig", "dataclass_from_dict"]
+
+#: fields added to :class:`VLAConfig` after the shipped teacher; left out of
+#: :meth:`VLAConfig.identity_dict` while the vision mixer is off
+LATER_FIELDS: tuple[str, ...] = ("vision_mixer", "vision_mixer_kernel")
 
 
 def dataclass_from_dict(cls: type, data: dict[str, Any]) -> Any:
@@ -75,6 +79,14 @@ class VLAConfig:
     image_size: int = 84
     #: patch size; ``image_size // patch_size`` patches per side, the remainder is cropped
     patch_size: int = 8
+    #: depthwise-convolution token-mixing blocks after the patch embedding (0: none, the shipped
+    #: teacher's). Each block adds a ``vision_mixer_kernel``-square depthwise convolution over
+    #: the token grid and a d x d projection to the tokens (pre-norm, residual, the projection
+    #: zero-initialised), so that a vision token also carries its neighbours' content, as a
+    #: ViT tower's tokens do: a pruned token's content then survives in the kept ones.
+    vision_mixer: int = 0
+    #: the mixing convolution's kernel size (odd)
+    vision_mixer_kernel: int = 5
     #: proprio vector size (eef position 3, eef quaternion 4, gripper qpos 2)
     proprio_dim: int = 9
     # -- instruction --------------------------------------------------------------------
@@ -133,6 +145,15 @@ class VLAConfig:
             raise ValueError(
                 f"head_width {self.head_width} must split into {self.head_heads} heads"
             )
+        if (
+            self.vision_mixer < 0
+            or self.vision_mixer_kernel < 1
+            or self.vision_mixer_kernel % 2 == 0
+        ):
+            raise ValueError(
+                f"vision_mixer must be >= 0 and vision_mixer_kernel odd and >= 1, got "
+                f"{self.vision_mixer} and {self.vision_mixer_kernel}"
+            )
         if self.text_encoder not in ("hashed", "minilm"):
             raise ValueError(
                 f"text_encoder must be 'hashed' or 'minilm', got {self.text_encoder!r}"
@@ -170,6 +191,16 @@ class VLAConfig:
     def to_dict(self) -> dict[str, Any]:
         """The configuration as a plain dict (for ``torch.load(weights_only=True)``)."""
         return asdict(self)
+
+    def identity_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the fields added after the shipped teacher while they hold
+        the value that reproduces it (:data:`LATER_FIELDS`), so that a config's fingerprint
+        (a router's binding to its teacher) does not change when a field is added."""
+        data = self.to_dict()
+        if data["vision_mixer"] == 0:
+            for name in LATER_FIELDS:
+                data.pop(name)
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> VLAConfig:

@@ -7,7 +7,8 @@ counts. Element-wise work (norms, activations, RoPE, residuals) is left out of b
 Per sample, with ``S`` tokens, width ``d``, MLP ratio ``r``:
 
 - backbone layer: ``2 S d^2 (4 + 2 r)`` (qkv, output projection, MLP) ``+ 4 S^2 d`` (attention);
-- vision: ``2 N_v (3 p^2) d`` (patch convolution);
+- vision: ``2 N_v (3 p^2) d`` (patch convolution), plus ``2 N_v d (k^2 + d)`` per
+  token-mixing block (``vision_mixer``);
 - other: ``2 T_max d_text d`` (text projection of every slot) ``+ 2 P d`` (proprio projection);
 - routed step: the gated backbone (:func:`gated_backbone_flops`), FastV-style's two-stage
   backbone (:func:`fastv_backbone_flops`), the cache key's hash (:func:`hash_flops`) and the
@@ -64,8 +65,11 @@ def backbone_flops(
 
 
 def vision_flops(config: VLAConfig, batch: int = 1) -> int:
-    """The patch embedding."""
-    return batch * 2 * config.n_vision * 3 * config.patch_size**2 * config.d_model
+    """The patch embedding and the token-mixing blocks (``vision_mixer``: a depthwise
+    ``k x k`` convolution and a ``d x d`` projection each)."""
+    n, d = config.n_vision, config.d_model
+    mixer = config.vision_mixer * 2 * n * d * (config.vision_mixer_kernel**2 + d)
+    return batch * (2 * n * 3 * config.patch_size**2 * d + mixer)
 
 
 def other_flops(config: VLAConfig, batch: int = 1) -> int:

@@ -100,12 +100,22 @@ def random_token_mask(
     return rank < k[:, None]
 
 
+#: how :func:`stochastic_depth_mask` spreads ``layer_drop`` over the blocks
+LAYER_DROP_SCHEDULES = ("linear", "uniform")
+
+
 def stochastic_depth_mask(
-    batch: int, n_layers: int, layer_drop: float, generator: torch.Generator | None = None
+    batch: int,
+    n_layers: int,
+    layer_drop: float,
+    generator: torch.Generator | None = None,
+    schedule: str = "linear",
 ) -> torch.Tensor:
     """Stochastic depth (Huang et al. 2016, the linear decay rule): bool ``[batch, n_layers]``,
     True for the blocks a sample runs; block ``l`` is skipped with probability
-    ``layer_drop * l / (n_layers - 1)`` (never the first, ``layer_drop`` at the last). A
+    ``layer_drop * l / (n_layers - 1)`` (never the first, ``layer_drop`` at the last);
+    ``schedule="uniform"`` skips every block with probability ``layer_drop``, which trains
+    every pair of blocks to be skippable, as a router choosing any blocks needs. A
     skipped block is bypassed through its residual stream, the path the router's layer
     skipping takes at inference (:func:`~ac2vla_rl.models.layer_skip.run_gated_blocks`).
 
@@ -115,9 +125,19 @@ def stochastic_depth_mask(
         >>> m = stochastic_depth_mask(4000, 3, 0.4, torch.Generator().manual_seed(0))
         >>> [round(1 - float(x), 1) for x in m.float().mean(0)]  # skip rate per block
         [0.0, 0.2, 0.4]
+        >>> m = stochastic_depth_mask(4000, 3, 0.4, torch.Generator().manual_seed(0), "uniform")
+        >>> [round(1 - float(x), 1) for x in m.float().mean(0)]
+        [0.4, 0.4, 0.4]
     """
     check_layer_drop(layer_drop)
+    if schedule not in LAYER_DROP_SCHEDULES:
+        raise ValueError(
+            f"layer drop schedule must be one of {', '.join(LAYER_DROP_SCHEDULES)}, got "
+            f"{schedule!r}"
+        )
     depth = torch.arange(n_layers, dtype=torch.float32) / max(n_layers - 1, 1)
+    if schedule == "uniform":
+        depth = torch.ones(n_layers)
     return torch.rand(batch, n_layers, generator=generator) >= layer_drop * depth
 
 
@@ -278,7 +298,11 @@ class DenseVLA(nn.Module):
 
     def vision_center(self) -> torch.Tensor:
         """The constant part of the pooled vision feature ``v_bar`` ``[d]``: the mean of the
-        position embeddings plus the patch bias."""
+        position embeddings plus the patch bias (with token mixing, which is nonlinear: the
+        pooled tokens of an all-zero input after scaling, a mid-grey image)."""
+        if len(self.vision.mixer):  # nonlinear: the pooled tokens of a mid-grey image
+            grey = torch.full((1, 3, self.config.image_size, self.config.image_size), 127.5)
+            return self.vision(grey.to(self.vision.patch.weight)).mean((0, 1))
         return self.vision.position_embeddings().mean(0) + self.vision.patch.bias
 
     def readout_token(self, batch: int) -> torch.Tensor:
@@ -468,6 +492,7 @@ class DenseVLA(nn.Module):
         cells: bool = True,
         token_keep_draw: str = "step",
         layer_drop: float = 0.0,
+        layer_drop_schedule: str = "linear",
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -486,7 +511,8 @@ class DenseVLA(nn.Module):
 
         Stochastic depth (``layer_drop`` > 0, an addition to the paper, off by default): every
         sample skips block ``l`` with probability ``layer_drop * l / (L - 1)``
-        (:func:`stochastic_depth_mask`), bypassed through the residual stream as the router's
+        (:func:`stochastic_depth_mask`; ``layer_drop_schedule="uniform"``: ``layer_drop``
+        at every block), bypassed through the residual stream as the router's
         layer skipping is at inference (the same :meth:`gated_z` / :meth:`compacted_z` path).
         With both off nothing is drawn and the loss is the plain one, bit for bit.
         """
@@ -500,7 +526,9 @@ class DenseVLA(nn.Module):
         n_drop = round(token_drop * b)
         layer_mask = None
         if layer_drop > 0:
-            layer_mask = stochastic_depth_mask(b, self.config.n_layers, layer_drop, generator)
+            layer_mask = stochastic_depth_mask(
+                b, self.config.n_layers, layer_drop, generator, layer_drop_schedule
+            )
             layer_mask = layer_mask.to(batch["pixels"].device)
         if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])

@@ -127,7 +127,7 @@ LEGACY_BINDINGS: dict[str, str] = {
 
 def config_fingerprint(config: VLAConfig) -> str:
     """SHA-256 (16 hex digits) of the teacher's config: a router is bound to its teacher."""
-    blob = json.dumps(config.to_dict(), sort_keys=True).encode()
+    blob = json.dumps(config.identity_dict(), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
