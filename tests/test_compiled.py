@@ -15,6 +15,8 @@ which from a cold cache takes minutes on the 2-core CI machine.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -127,6 +129,21 @@ def test_compiled_dense_policy_equals_eager_in_float64():
     # batch 3 runs in the bucket of 4: one graph per stage
     assert {g[0] for g in fast.vla.compiled.graphs} == {"vision", "block", "ddim"}
     assert fast.vla.compiled.num_graphs == 3
+
+
+def test_compiled_dense_policy_with_token_mixing_equals_eager_in_float64():
+    def mixed():
+        torch.manual_seed(0)
+        vla = DenseVLA(replace(CFG, vision_mixer=1, vision_mixer_kernel=3))
+        for p in [*vla.head.parameters(), *vla.vision.mixer.parameters()]:
+            torch.nn.init.normal_(p, std=0.3)
+        return vla.to(torch.float64).eval()
+
+    eager = DenseVLAPolicy(mixed(), seed=0)
+    fast = DenseVLAPolicy(mixed(), seed=0, compile=True)
+    steps = frames(2, 1)
+    for a, b in zip(rollout(eager, steps), rollout(fast, steps), strict=True):
+        assert (a[ACTION_CHUNK] - b[ACTION_CHUNK]).abs().max() < 1e-9
 
 
 def test_compiled_dense_feature_equals_eager_in_float32():
