@@ -23,7 +23,13 @@ teacher's shipped router brings its routing options and all run at the defaults)
   --num-layers-skipped 2 --router none``);
 - ``fastv-0.4``: FastV-style pruning to 40% after the first 2 layers (``--method fastv-style
   --keep-ratio 0.4``);
-- ``static-3-4``: layers 3 and 4 never run (``--method static-layer-drop --static-drop 3 4``).
+- ``static-3-4``: layers 3 and 4 never run (``--method static-layer-drop --static-drop 3 4``);
+- ``chunk-stride-8`` (only when named): re-plan every 8 steps and execute the chunk open-loop
+  between (``--method chunk-stride --stride 8``), the baseline that reacting must beat on the
+  perturbed suite.
+
+The teacher's acceptance on the reported seeds runs the same recipe with ``--seed 10000
+--episodes 50`` (dense on both suites, ``chunk-stride-8`` on the perturbed one).
 
 Each teacher and setting gets a folder ``<out-dir>/<teacher>/<setting>/`` of the evaluation's
 per-task JSONs (reruns resume from their episode logs), ``summary.json`` in ``--out-dir`` holds
@@ -54,7 +60,10 @@ SETTINGS: dict[str, list[str]] = {
     + ["--router", "none"],
     "static-3-4": ["--method", "static-layer-drop", "--mode", "layers", "--static-drop", "3", "4"]
     + ["--router", "none"],
+    "chunk-stride-8": ["--method", "chunk-stride", "--stride", "8"],
 }
+#: the settings run when ``--settings`` is not given (the tolerance table's)
+TOLERANCE_SETTINGS: list[str] = [s for s in SETTINGS if s != "chunk-stride-8"]
 
 
 @dataclass
@@ -67,7 +76,7 @@ class ToleranceOptions:
         metadata={"help": "teachers as name=checkpoint (the name labels the table's columns)"},
     )
     settings: list[str] = field(
-        default_factory=lambda: list(SETTINGS),
+        default_factory=lambda: list(TOLERANCE_SETTINGS),
         metadata={"help": f"settings to run, of {list(SETTINGS)}"},
     )
     tasks: list[str] = field(

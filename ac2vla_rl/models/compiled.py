@@ -4,9 +4,9 @@ On a CPU at batch 1 an eager step is bound by per-operator overhead (``docs/desi
 CPU at batch 1"). :class:`CompiledVLA` compiles the three stages every step pays for, each as
 one graph per input signature (``dynamic=False``):
 
-- the vision encoder (patch embedding and position embeddings; the patch embedding as one
-  matrix product, :meth:`VisionEncoder.forward_matmul
-  <ac2vla_rl.models.VisionEncoder.forward_matmul>`);
+- the vision encoder (patch embedding, position embeddings and the token-mixing blocks when
+  ``vision_mixer`` > 0; the patch embedding as one matrix product,
+  :meth:`VisionEncoder.forward_matmul <ac2vla_rl.models.VisionEncoder.forward_matmul>`);
 - one backbone block. The six blocks share one graph per shape: the compiled function takes the
   block as an argument and its weights are graph inputs, so a layer-gated backbone calls the
   same graph for whichever layers run, and a skipped layer is still not computed;
