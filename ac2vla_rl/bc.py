@@ -45,6 +45,7 @@ from ac2vla_rl.models.config import VLAConfig, dataclass_from_dict
 from ac2vla_rl.models.vla import (
     LAYER_DROP_SCHEDULES,
     TOKEN_KEEP_DRAWS,
+    TOKEN_MASK_KINDS,
     DenseVLA,
     check_layer_drop,
     check_token_drop,
@@ -329,6 +330,12 @@ class BCOptions:
         "how --token-keep's share is drawn: step (once per step for all its samples, the first "
         "recipe) or sample (per sample)",
     )
+    token_masks: str = _option(
+        "random",
+        "which subsets --token-drop's samples keep: random (uniform, the first recipe), content "
+        "(the top share by a random projection of the tokens, clumped by appearance as a "
+        "router's choice is) or mixed (each sample one of the two)",
+    )
     token_weighting: str = _option(
         "cells",
         "how --token-drop's kept tokens weigh in attention: cells (each counts for the dropped "
@@ -460,6 +467,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "token_weighting",
         "layer_drop",
         "layer_drop_schedule",
+        "token_masks",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -618,6 +626,10 @@ def _train_steps(
             f"layer_drop_schedule must be one of {', '.join(LAYER_DROP_SCHEDULES)}, got "
             f"{opts.layer_drop_schedule!r}"
         )
+    if opts.token_masks not in TOKEN_MASK_KINDS:
+        raise ValueError(
+            f"token_masks must be one of {', '.join(TOKEN_MASK_KINDS)}, got {opts.token_masks!r}"
+        )
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)
@@ -651,6 +663,7 @@ def _train_steps(
                 token_keep_draw=opts.token_keep_draw,
                 layer_drop=opts.layer_drop,
                 layer_drop_schedule=opts.layer_drop_schedule,
+                token_masks=opts.token_masks,
                 cells=opts.token_weighting == "cells",
             )
         opt.zero_grad(set_to_none=True)

@@ -13,12 +13,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ac2vla_rl.bc import BCOptions, grow_vision_mixer, train_bc
 from ac2vla_rl.models import DenseVLA, VLAConfig, vision_flops
-from ac2vla_rl.models.vla import stochastic_depth_mask
+from ac2vla_rl.models import vla as vla_module
+from ac2vla_rl.models.vla import content_token_mask, random_token_mask, stochastic_depth_mask
 from ac2vla_rl.policy.dense import DenseVLAPolicy
 from ac2vla_rl.policy.routed import config_fingerprint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_pretrain import CFG, demos  # noqa: E402
+from test_token_drop import _batch  # noqa: E402
 
 SMALL = tiny_vla_config()
 
@@ -120,3 +122,42 @@ def test_train_bc_passes_the_layer_drop_schedule(monkeypatch):
     assert seen == ["uniform"]
     with pytest.raises(ValueError, match="layer_drop_schedule must be one of linear, uniform"):
         train_bc(CFG, demos(), BCOptions(steps=1, progress=False, layer_drop_schedule="x"))
+
+
+def test_content_masks_keep_tokens_clumped_by_appearance_and_random_ones_are_unchanged():
+    torch.manual_seed(0)
+    # two appearances: tokens 0-49 bright, 50-99 dark; a content mask keeps one kind mostly
+    V = torch.cat([torch.ones(1, 50, 8), -torch.ones(1, 50, 8)], 1) + 0.01 * torch.randn(1, 100, 8)
+    m = content_token_mask(V.expand(64, -1, -1), 0.4, torch.Generator().manual_seed(0))
+    assert m.sum(-1).eq(40).all()
+    same_side = torch.maximum(m[:, :50].sum(-1), m[:, 50:].sum(-1))
+    assert same_side.eq(40).all()
+    u = random_token_mask(64, 100, 0.4, torch.Generator().manual_seed(0))
+    assert torch.maximum(u[:, :50].sum(-1), u[:, 50:].sum(-1)).float().mean() < 30
+
+
+@pytest.mark.parametrize("kinds", ["content", "mixed"])
+def test_train_bc_draws_the_token_masks_asked_for(monkeypatch, kinds):
+    seen = []
+    real = vla_module.content_token_mask
+
+    def spy(V, keep, generator=None):
+        seen.append(V.shape[0])
+        return real(V, keep, generator)
+
+    monkeypatch.setattr(vla_module, "content_token_mask", spy)
+    opts = BCOptions(steps=1, progress=False, token_drop=1.0, token_masks=kinds)
+    train_bc(CFG, demos(), opts)
+    assert seen and seen[0] > 0
+    with pytest.raises(ValueError, match="token_masks must be one of random, content, mixed"):
+        train_bc(CFG, demos(), BCOptions(steps=1, progress=False, token_masks="clumps"))
+
+
+def test_random_token_masks_are_todays_loss_bit_for_bit():
+    torch.manual_seed(0)
+    vla = DenseVLA(SMALL)
+    batch = _batch()
+    kw = dict(token_drop=0.5, token_keep=(0.3, 0.9))
+    a = vla.loss(batch, torch.Generator().manual_seed(3), **kw)
+    b = vla.loss(batch, torch.Generator().manual_seed(3), token_masks="random", **kw)
+    assert torch.equal(a, b)

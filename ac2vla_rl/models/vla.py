@@ -38,6 +38,7 @@ __all__ = [
     "TOKEN_KEEP_DRAWS",
     "DenseVLA",
     "check_layer_drop",
+    "content_token_mask",
     "check_token_drop",
     "random_token_mask",
     "registered_instructions",
@@ -46,6 +47,8 @@ __all__ = [
 
 #: how token-drop training draws the kept share: once per step for all its samples, or per sample
 TOKEN_KEEP_DRAWS = ("step", "sample")
+#: which subsets token-drop training keeps (:meth:`DenseVLA.loss`'s ``token_masks``)
+TOKEN_MASK_KINDS = ("random", "content", "mixed")
 
 
 def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
@@ -102,6 +105,35 @@ def random_token_mask(
 
 #: how :func:`stochastic_depth_mask` spreads ``layer_drop`` over the blocks
 LAYER_DROP_SCHEDULES = ("linear", "uniform")
+
+
+def content_token_mask(
+    V: torch.Tensor,
+    keep: float | torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """A content-correlated keep mask ``[B, N]`` bool: each row keeps the top ``keep`` share
+    (a float, or ``[B]`` shares) of its tokens ``V`` ``[B, N, d]`` by their projection onto a
+    random direction drawn per row. An untrained router scores tokens so (``<W_v v_i, W_c c>``
+    is a projection of ``v_i`` onto ``W_v^T W_c c``), and a trained one by content too: its
+    subsets are clumped by appearance (e.g. all of the table), not spread like uniform ones, so
+    token-drop training on them teaches the teacher to act from such subsets.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.vla import content_token_mask
+        >>> V = torch.arange(10.0)[None, :, None].expand(2, 10, 1)
+        >>> m = content_token_mask(V, 0.3, torch.Generator().manual_seed(0))
+        >>> m.sum(-1).tolist(), m[0].nonzero().flatten().tolist() in ([0, 1, 2], [7, 8, 9])
+        ([3, 3], True)
+    """
+    b, n, d = V.shape
+    direction = torch.randn(b, d, 1, generator=generator).to(V)
+    scores = (V.detach() @ direction)[..., 0]
+    shares = keep if isinstance(keep, torch.Tensor) else torch.full((b,), float(keep))
+    k = (shares.reshape(-1) * n).round().long().clamp(1, n).to(V.device)
+    rank = scores.argsort(-1, descending=True).argsort(-1)
+    return rank < k[:, None]
 
 
 def stochastic_depth_mask(
@@ -493,6 +525,7 @@ class DenseVLA(nn.Module):
         token_keep_draw: str = "step",
         layer_drop: float = 0.0,
         layer_drop_schedule: str = "linear",
+        token_masks: str = "random",
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -508,6 +541,9 @@ class DenseVLA(nn.Module):
         proportional attention bias when ``cells``). A teacher trained so tolerates the
         router's compaction; with ``token_drop=0`` nothing is drawn and the loss is the plain one.
         ``token_keep_draw="sample"`` draws the kept share per sample instead of once per call.
+        ``token_masks`` picks the subsets: ``"random"`` (uniform), ``"content"``
+        (:func:`content_token_mask`, clumped by appearance as a router's are) or ``"mixed"``
+        (each sample one of the two, with probability 1/2).
 
         Stochastic depth (``layer_drop`` > 0, an addition to the paper, off by default): every
         sample skips block ``l`` with probability ``layer_drop * l / (L - 1)``
@@ -533,7 +569,11 @@ class DenseVLA(nn.Module):
         if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
-            draw = (token_keep, token_keep_draw, cells)
+            if token_masks not in TOKEN_MASK_KINDS:
+                raise ValueError(
+                    f"token_masks must be one of {', '.join(TOKEN_MASK_KINDS)}, got {token_masks!r}"
+                )
+            draw = (token_keep, token_keep_draw, cells, token_masks)
             z = self._regularised_z(batch, n_drop, draw, layer_mask, generator)
         target = batch["action_chunk"].to(z.dtype)
         reps = self.config.head_repeats if repeats is None else repeats
@@ -543,15 +583,15 @@ class DenseVLA(nn.Module):
         self,
         batch: Mapping[str, Any],
         n_drop: int,
-        draw: tuple[tuple[float, float], str, bool],
+        draw: tuple[tuple[float, float], str, bool, str],
         layer_mask: torch.Tensor | None,
         generator: torch.Generator | None,
     ) -> torch.Tensor:
         """:meth:`loss`'s ``z`` under its regularisers: the first ``n_drop`` samples on a
         random share of their vision tokens (``draw`` = ``(token_keep, token_keep_draw,
-        cells)``, :meth:`compacted_z`), every sample under its stochastic-depth
+        cells, token_masks)``, :meth:`compacted_z`), every sample under its stochastic-depth
         ``layer_mask`` (:meth:`gated_z`; None: every layer)."""
-        token_keep, token_keep_draw, cells = draw
+        token_keep, token_keep_draw, cells, kinds = draw
         b = batch["pixels"].shape[0]
         V = self.encode_vision(batch["pixels"])
         E, mask = self.embed_text(batch["task_id"])
@@ -559,7 +599,7 @@ class DenseVLA(nn.Module):
         parts = []
         if n_drop:
             keep = self._token_keep(n_drop, token_keep, token_keep_draw, generator)
-            token_mask = random_token_mask(n_drop, V.shape[1], keep, generator).to(V.device)
+            token_mask = self._token_mask(V[:n_drop], keep, kinds, generator)
             sub = mask[:n_drop] if mask is not None else None
             z_drop, _ = self.compacted_z(
                 V[:n_drop],
@@ -583,6 +623,22 @@ class DenseVLA(nn.Module):
                 parts.append(z_rest)
         z = torch.cat(parts)
         return z
+
+    @staticmethod
+    def _token_mask(
+        V: torch.Tensor, keep: float | torch.Tensor, kinds: str, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """The keep masks of token-drop training's samples ``V`` ``[n, N, d]`` (``kinds``: as
+        :meth:`loss`'s ``token_masks``)."""
+        n, n_tokens = V.shape[:2]
+        if kinds == "random":
+            return random_token_mask(n, n_tokens, keep, generator).to(V.device)
+        content = content_token_mask(V, keep, generator)
+        if kinds == "content":
+            return content
+        uniform = random_token_mask(n, n_tokens, keep, generator).to(V.device)
+        pick = (torch.rand(n, generator=generator) < 0.5).to(V.device)
+        return torch.where(pick[:, None], content, uniform)
 
     @staticmethod
     def _token_keep(
