@@ -140,3 +140,23 @@ def test_teacher_tolerance_tabulates_each_teacher_against_its_own_dense_run(teac
     assert "| tokens-0.4 | 0 (0/1 = 0%, +0) | 0 (0/1 = 0%, +0) |" in done.stdout
     bad = recipe("teacher_tolerance", "--settings", "nope", "--out-dir", str(out), check=False)
     assert bad.returncode != 0 and "unknown settings" in bad.stderr + bad.stdout
+
+
+def test_offline_tolerance_sees_no_change_when_every_token_is_kept():
+    sys.path.insert(0, str(REPO / "experiments"))
+    sys.path.insert(0, str(REPO / "tests"))
+    import teacher_offline_tolerance as offline
+    from test_pretrain import CFG, demos
+
+    from ac2vla_rl.bc import BCDataset
+
+    torch.manual_seed(0)
+    model = DenseVLA(CFG).eval()
+    batch = BCDataset.from_source(demos(), chunk_len=CFG.chunk_len).get(torch.arange(8))
+    with torch.no_grad():
+        full = offline.tolerance(model, batch, 1.0, seed=0)
+        half = offline.tolerance(model, batch, 0.5, seed=0)
+    for kind in ("spread", "random", "content"):
+        assert full[f"z_change_{kind}"] < 1e-3 and full[f"action_change_{kind}"] < 1e-6
+        assert half[f"z_change_{kind}"] > 1e-3
+    assert full["z_change_layers"] > 1e-3  # a third of the blocks skipped

@@ -1,0 +1,124 @@
+"""Recipe: how much a teacher's output moves when it loses tokens or layers, offline, on
+demonstration frames (no simulator; about a minute per teacher on one core).
+
+For a seeded sample of frames of a demonstration store, each teacher is run dense and on
+subsets of its vision tokens (keep 0.4) of three kinds, and with stochastic depth:
+
+- ``spread``: the first 40% of :func:`~ac2vla_rl.models.router.spread_order` (evenly spread);
+- ``random``: uniform random subsets (:func:`~ac2vla_rl.models.vla.random_token_mask`);
+- ``content``: the top 40% by a random projection of the tokens
+  (:func:`~ac2vla_rl.models.vla.content_token_mask`), the kind of subset an untrained router's
+  scores pick (``<W_v v_i, W_c c>`` projects each token onto one direction);
+- ``layers``: each block skipped with probability 1/3 (about 2 of 6).
+
+It reports, per kind, the relative change of the cognition feature ``|z - z_dense| / |z_dense|``
+and the mean squared change of the first action against the dense one (the same DDIM noise),
+plus the behaviour-cloning loss (the same timesteps and noise). Run from the repository root::
+
+    python experiments/teacher_offline_tolerance.py --demos $DATA/demos \\
+        --teachers shipped=ac2vla_rl/checkpoints/dense_teacher.pt \\
+                   v2b=checkpoints/candidates/dense_teacher_v2b.pt \\
+        --out results/teacher_offline_tolerance.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ac2vla_rl.bc import BCDataset, load_dense_vla
+from ac2vla_rl.cli import parse_options, run_cli
+from ac2vla_rl.demos import load_demos
+from ac2vla_rl.models.router import spread_order
+from ac2vla_rl.models.vla import content_token_mask, random_token_mask, stochastic_depth_mask
+
+
+@dataclass
+class OfflineToleranceOptions:
+    """Options of ``experiments/teacher_offline_tolerance.py``."""
+
+    demos: str = field(default="", metadata={"help": "demonstration store (train/collect.py)"})
+    teachers: list[str] = field(
+        default_factory=list, metadata={"help": "teachers as name=checkpoint"}
+    )
+    frames: int = field(default=128, metadata={"help": "frames sampled from the store"})
+    keep: float = field(default=0.4, metadata={"help": "kept share of vision tokens"})
+    seed: int = field(default=123, metadata={"help": "seed of the frame sample and the masks"})
+    out: str = field(default="", metadata={"help": "JSON file for the figures (none: print)"})
+
+
+def tolerance(model, batch, keep: float, seed: int) -> dict[str, float]:
+    """The figures of one teacher on one batch of frames (see the module docstring)."""
+    n = batch["pixels"].shape[0]
+    V = model.encode_vision(batch["pixels"])
+    E, mask = model.embed_text(batch["task_id"])
+    tokens, positions, kpm = model.assemble(V, E, mask, batch["proprio"])
+    z_dense = model.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+    n_v, k = V.shape[1], round(keep * V.shape[1])
+    spread = torch.zeros(n, n_v, dtype=torch.bool)
+    spread[:, spread_order(model.config.grid)[:k]] = True
+    gen = torch.Generator().manual_seed(seed)
+    masks = {
+        "spread": spread,
+        "random": random_token_mask(n, n_v, keep, gen),
+        "content": content_token_mask(V, keep, gen),
+    }
+    feats = {
+        kind: model.compacted_z(V, E, mask, batch["proprio"], m)[0] for kind, m in masks.items()
+    }
+    layer_mask = stochastic_depth_mask(n, model.config.n_layers, 1 / 3, gen, "uniform")
+    feats["layers"] = model.gated_z(tokens, positions, kpm, layer_mask)[0]
+    first = model.sample_actions(z_dense, torch.Generator().manual_seed(seed))[:, 0]
+    target = batch["action_chunk"][:, 0]
+    out = {"action_error_dense": float((first - target).pow(2).mean())}
+    for kind, z in feats.items():
+        action = model.sample_actions(z, torch.Generator().manual_seed(seed))[:, 0]
+        out[f"z_change_{kind}"] = float(
+            (z - z_dense).norm(dim=-1).mean() / z_dense.norm(dim=-1).mean()
+        )
+        out[f"action_change_{kind}"] = float((action - first).pow(2).mean())
+    loss_gen = lambda: torch.Generator().manual_seed(seed)  # noqa: E731
+    out["loss_dense"] = float(model.loss(batch, loss_gen()))
+    out["loss_random"] = float(
+        model.loss(batch, loss_gen(), token_drop=1.0, token_keep=(keep, keep), cells=False)
+    )
+    out["loss_layers"] = float(
+        model.loss(batch, loss_gen(), layer_drop=1 / 3, layer_drop_schedule="uniform")
+    )
+    return {key: round(value, 4) for key, value in out.items()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    opts = parse_options(
+        OfflineToleranceOptions,
+        sys.argv[1:] if argv is None else argv,
+        description=__doc__.splitlines()[0],
+    )
+    if not opts.demos or not opts.teachers:
+        raise ValueError("--demos and --teachers (name=checkpoint ...) are required")
+    models = {}
+    for spec in opts.teachers:
+        name, _, path = spec.partition("=")
+        models[name] = load_dense_vla(path).eval()
+    chunk_len = next(iter(models.values())).config.chunk_len
+    data = BCDataset.from_source(load_demos(opts.demos), chunk_len=chunk_len)
+    gen = torch.Generator().manual_seed(opts.seed)
+    batch = data.get(torch.randint(0, len(data), (opts.frames,), generator=gen))
+    results = {}
+    for name, model in models.items():
+        with torch.no_grad():
+            results[name] = tolerance(model, batch, opts.keep, opts.seed)
+        print(name, json.dumps(results[name]), flush=True)
+    if opts.out:
+        Path(opts.out).parent.mkdir(parents=True, exist_ok=True)
+        meta = {"demos": opts.demos, "frames": opts.frames, "keep": opts.keep, "seed": opts.seed}
+        Path(opts.out).write_text(json.dumps({"options": meta, "teachers": results}, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    run_cli(main, out_flag="--out")
