@@ -9,6 +9,8 @@ subsets of its vision tokens (keep 0.4) of three kinds, and with stochastic dept
 - ``content``: the top 40% by a random projection of the tokens
   (:func:`~ac2vla_rl.models.vla.content_token_mask`), the kind of subset an untrained router's
   scores pick (``<W_v v_i, W_c c>`` projects each token onto one direction);
+- ``router``: the subsets an untrained router picks (``--router none --mode tokens``, as the
+  closed-loop tolerance table runs it; previous action and step index zero);
 - ``layers``: each block skipped with probability 1/3 (about 2 of 6).
 
 It reports, per kind, the relative change of the cognition feature ``|z - z_dense| / |z_dense|``
@@ -51,6 +53,31 @@ class OfflineToleranceOptions:
     out: str = field(default="", metadata={"help": "JSON file for the figures (none: print)"})
 
 
+def untrained_router_mask(model, batch, keep: float) -> torch.Tensor:
+    """The keep masks ``[B, N_v]`` an untrained router (seed 0) picks on ``batch``."""
+    from tensordict import TensorDict
+
+    from ac2vla_rl.keys import TOKEN_MASK
+    from ac2vla_rl.models.routing import RoutingConfig
+    from ac2vla_rl.policy import RoutedVLAPolicy
+
+    torch.manual_seed(0)
+    policy = RoutedVLAPolicy(model, None, RoutingConfig(mode="tokens", keep_ratio=keep), seed=0)
+    n = batch["pixels"].shape[0]
+    td = TensorDict(
+        {
+            "pixels": batch["pixels"],
+            "proprio": batch["proprio"],
+            "task_id": batch["task_id"],
+            "prev_action": torch.zeros(n, model.config.action_dim),
+            "action_delta_norm": torch.zeros(n, 1),
+            "step_count": torch.zeros(n, 1, dtype=torch.long),
+        },
+        [n],
+    )
+    return policy(td)[TOKEN_MASK].bool()
+
+
 def tolerance(model, batch, keep: float, seed: int) -> dict[str, float]:
     """The figures of one teacher on one batch of frames (see the module docstring)."""
     n = batch["pixels"].shape[0]
@@ -66,6 +93,7 @@ def tolerance(model, batch, keep: float, seed: int) -> dict[str, float]:
         "spread": spread,
         "random": random_token_mask(n, n_v, keep, gen),
         "content": content_token_mask(V, keep, gen),
+        "router": untrained_router_mask(model, batch, keep),
     }
     feats = {
         kind: model.compacted_z(V, E, mask, batch["proprio"], m)[0] for kind, m in masks.items()

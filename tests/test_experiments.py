@@ -156,7 +156,7 @@ def test_offline_tolerance_sees_no_change_when_every_token_is_kept():
     with torch.no_grad():
         full = offline.tolerance(model, batch, 1.0, seed=0)
         half = offline.tolerance(model, batch, 0.5, seed=0)
-    for kind in ("spread", "random", "content"):
+    for kind in ("spread", "random", "content", "router"):
         assert full[f"z_change_{kind}"] < 1e-3 and full[f"action_change_{kind}"] < 1e-6
         assert half[f"z_change_{kind}"] > 1e-3
     assert full["z_change_layers"] > 1e-3  # a third of the blocks skipped
