@@ -616,20 +616,16 @@ def _train_steps(
     check_layer_drop(opts.layer_drop)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
-    if opts.token_keep_draw not in TOKEN_KEEP_DRAWS:
-        raise ValueError(
-            f"token_keep_draw must be one of {', '.join(TOKEN_KEEP_DRAWS)}, got "
-            f"{opts.token_keep_draw!r}"
-        )
-    if opts.layer_drop_schedule not in LAYER_DROP_SCHEDULES:
-        raise ValueError(
-            f"layer_drop_schedule must be one of {', '.join(LAYER_DROP_SCHEDULES)}, got "
-            f"{opts.layer_drop_schedule!r}"
-        )
-    if opts.token_masks not in TOKEN_MASK_KINDS:
-        raise ValueError(
-            f"token_masks must be one of {', '.join(TOKEN_MASK_KINDS)}, got {opts.token_masks!r}"
-        )
+    choices = {
+        "token_keep_draw": TOKEN_KEEP_DRAWS,
+        "layer_drop_schedule": LAYER_DROP_SCHEDULES,
+        "token_masks": TOKEN_MASK_KINDS,
+    }
+    for name, allowed in choices.items():
+        if getattr(opts, name) not in allowed:
+            raise ValueError(
+                f"{name} must be one of {', '.join(allowed)}, got {getattr(opts, name)!r}"
+            )
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(dataset, opts.task_weights)

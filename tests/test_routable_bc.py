@@ -167,14 +167,19 @@ def test_pretrain_flags_set_the_regularisers():
 def test_train_bc_runs_token_dropout_with_the_token_weighting_asked_for(
     monkeypatch, weighting, cells
 ):
+    opts = BCOptions(steps=1, progress=False, token_drop=0.5, token_weighting=weighting)
+    assert loss_arguments_seen(monkeypatch, opts, "cells") == [cells]
+
+
+def loss_arguments_seen(monkeypatch, opts: BCOptions, name: str) -> list:
+    """The ``name`` keyword :func:`train_bc` passes to ``DenseVLA.loss`` at each step."""
     seen = []
     real = DenseVLA.loss
 
     def spy(self, batch, *args, **kw):
-        seen.append(kw["cells"])
+        seen.append(kw[name])
         return real(self, batch, *args, **kw)
 
     monkeypatch.setattr(DenseVLA, "loss", spy)
-    opts = BCOptions(steps=1, progress=False, token_drop=0.5, token_weighting=weighting)
     train_bc(CFG, demos(), opts)
-    assert seen == [cells]
+    return seen

@@ -20,6 +20,7 @@ from ac2vla_rl.policy.routed import config_fingerprint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_pretrain import CFG, demos  # noqa: E402
+from test_routable_bc import loss_arguments_seen  # noqa: E402
 from test_token_drop import _batch  # noqa: E402
 
 SMALL = tiny_vla_config()
@@ -109,17 +110,8 @@ def test_uniform_stochastic_depth_skips_every_block_at_layer_drop():
 
 
 def test_train_bc_passes_the_layer_drop_schedule(monkeypatch):
-    seen = []
-    real = DenseVLA.loss
-
-    def spy(self, batch, *args, **kw):
-        seen.append(kw["layer_drop_schedule"])
-        return real(self, batch, *args, **kw)
-
-    monkeypatch.setattr(DenseVLA, "loss", spy)
     opts = BCOptions(steps=1, progress=False, layer_drop=0.2, layer_drop_schedule="uniform")
-    train_bc(CFG, demos(), opts)
-    assert seen == ["uniform"]
+    assert loss_arguments_seen(monkeypatch, opts, "layer_drop_schedule") == ["uniform"]
     with pytest.raises(ValueError, match="layer_drop_schedule must be one of linear, uniform"):
         train_bc(CFG, demos(), BCOptions(steps=1, progress=False, layer_drop_schedule="x"))
 

@@ -95,10 +95,16 @@ def random_token_mask(
         >>> random_token_mask(2, 10, shares, torch.Generator().manual_seed(0)).sum(-1).tolist()
         [3, 9]
     """
-    scores = torch.rand(batch, n_tokens, generator=generator)
+    return _keep_top(torch.rand(batch, n_tokens, generator=generator), keep)
+
+
+def _keep_top(scores: torch.Tensor, keep: float | int | torch.Tensor) -> torch.Tensor:
+    """The top ``keep`` of each row of ``scores`` ``[B, N]``: :func:`topk_mask` for one share or
+    count, or ``round(share * N)`` (at least one) per row for a ``[B]`` tensor of shares."""
     if not isinstance(keep, torch.Tensor):
         return topk_mask(scores, keep)
-    k = (keep.reshape(-1) * n_tokens).round().long().clamp(1, n_tokens)
+    n = scores.shape[-1]
+    k = (keep.reshape(-1) * n).round().long().clamp(1, n).to(scores.device)
     rank = scores.argsort(-1, descending=True).argsort(-1)
     return rank < k[:, None]
 
@@ -127,13 +133,8 @@ def content_token_mask(
         >>> m.sum(-1).tolist(), m[0].nonzero().flatten().tolist() in ([0, 1, 2], [7, 8, 9])
         ([3, 3], True)
     """
-    b, n, d = V.shape
-    direction = torch.randn(b, d, 1, generator=generator).to(V)
-    scores = (V.detach() @ direction)[..., 0]
-    shares = keep if isinstance(keep, torch.Tensor) else torch.full((b,), float(keep))
-    k = (shares.reshape(-1) * n).round().long().clamp(1, n).to(V.device)
-    rank = scores.argsort(-1, descending=True).argsort(-1)
-    return rank < k[:, None]
+    direction = torch.randn(V.shape[0], V.shape[-1], 1, generator=generator).to(V)
+    return _keep_top((V.detach() @ direction)[..., 0], keep)
 
 
 def stochastic_depth_mask(
@@ -167,9 +168,10 @@ def stochastic_depth_mask(
             f"layer drop schedule must be one of {', '.join(LAYER_DROP_SCHEDULES)}, got "
             f"{schedule!r}"
         )
-    depth = torch.arange(n_layers, dtype=torch.float32) / max(n_layers - 1, 1)
     if schedule == "uniform":
         depth = torch.ones(n_layers)
+    else:
+        depth = torch.arange(n_layers, dtype=torch.float32) / max(n_layers - 1, 1)
     return torch.rand(batch, n_layers, generator=generator) >= layer_drop * depth
 
 
