@@ -108,8 +108,11 @@ class RouterConfig:
     #: learned per-position token logits b_i added to the keep scores, initialised from a
     #: farthest-point spread order (:func:`spread_order`), so that the first top-k keeps tokens
     #: spread over the image (on Lift frames 40 spread tokens move z by half as much as the
-    #: top-40 of the cognition token's attention); False (no b_i) for the routers before it
-    position_bias: bool = False
+    #: top-40 of the cognition token's attention). On by default, as distillation starts from
+    #: it: without b_i an untrained router's scores project every token on one random
+    #: direction, which keeps the plain table and drops the robot and the objects (the routers
+    #: before 2026-12-21 store ``False``)
+    position_bias: bool = True
     #: the initial b_i run linearly from +scale (first in the spread order) to -scale (last)
     position_bias_scale: float = 2.0
     #: a fourth head, the token budget gate's ``p_full`` (an addition to the paper; used when
