@@ -47,6 +47,7 @@ from ac2vla_rl.models.vla import (
     TOKEN_KEEP_DRAWS,
     TOKEN_MASK_KINDS,
     DenseVLA,
+    check_dense_share,
     check_layer_drop,
     check_token_drop,
 )
@@ -355,6 +356,11 @@ class BCOptions:
         "the last, the first recipe) or uniform (layer_drop at every block, so that any blocks "
         "a router picks were skipped in training)",
     )
+    dense_share: float = _option(
+        0.0,
+        "share of each batch (its last samples) that sees neither --token-drop nor --layer-drop, "
+        "so the dense network keeps a fixed share of the gradient (0: off, the first recipes)",
+    )
     task_weights: list[float] | None = _option(
         None,
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
@@ -468,6 +474,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "layer_drop",
         "layer_drop_schedule",
         "token_masks",
+        "dense_share",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -614,6 +621,7 @@ def _train_steps(
     model, opt, history = state.model, state.optimizer, state.history
     check_token_drop(opts.token_drop, opts.token_keep)
     check_layer_drop(opts.layer_drop)
+    check_dense_share(opts.dense_share, opts.token_drop)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
     choices = {
@@ -660,6 +668,7 @@ def _train_steps(
                 layer_drop=opts.layer_drop,
                 layer_drop_schedule=opts.layer_drop_schedule,
                 token_masks=opts.token_masks,
+                dense_share=opts.dense_share,
                 cells=opts.token_weighting == "cells",
             )
         opt.zero_grad(set_to_none=True)

@@ -123,6 +123,29 @@ def test_token_keep_per_sample_draws_a_share_per_sample_in_the_range(monkeypatch
     assert all(30 <= c <= 60 for c in counts) and len(set(counts)) > 1
 
 
+def test_the_dense_share_runs_every_block_and_leaves_the_other_samples_draws(monkeypatch):
+    torch.manual_seed(0)
+    vla = DenseVLA(SMALL).eval()
+    batch = _batch(4)
+    kw = dict(layer_drop=0.6, layer_drop_schedule="uniform")
+    with torch.no_grad():
+        full = vla.backbone_forward(*_inputs(vla, batch))
+        without = _z_of_loss(vla, batch, monkeypatch, **kw)
+        with_share = _z_of_loss(vla, batch, monkeypatch, dense_share=0.5, **kw)
+    torch.testing.assert_close(with_share[2:], full[2:], rtol=1e-5, atol=1e-5)
+    assert torch.equal(with_share[:2], without[:2])  # the same draws for the regularised half
+    assert not torch.allclose(without[2:], full[2:], atol=1e-4)  # they skipped blocks before
+
+
+def test_train_bc_passes_the_dense_share_and_refuses_one_overlapping_token_drop(monkeypatch):
+    opts = BCOptions(steps=1, progress=False, layer_drop=0.2, dense_share=0.25)
+    assert loss_arguments_seen(monkeypatch, opts, "dense_share") == [0.25]
+    with pytest.raises(ValueError, match="token_drop 0.8 \\+ dense_share 0.3 exceeds"):
+        train_bc(CFG, demos(), BCOptions(steps=1, progress=False, token_drop=0.8, dense_share=0.3))
+    assert pretrain.parse_args(["--dense-share", "0.4"]).bc.dense_share == 0.4
+    assert pretrain.parse_args([]).bc.dense_share == 0.0
+
+
 def test_stochastic_depth_rises_linearly_to_layer_drop_at_the_last_block():
     m = stochastic_depth_mask(20_000, 5, 0.4, torch.Generator().manual_seed(0))
     skip = 1 - m.float().mean(0)

@@ -37,6 +37,7 @@ from ac2vla_rl.models.vision import VisionEncoder
 __all__ = [
     "TOKEN_KEEP_DRAWS",
     "DenseVLA",
+    "check_dense_share",
     "check_layer_drop",
     "content_token_mask",
     "check_token_drop",
@@ -65,6 +66,23 @@ def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
     if len(keep) != 2 or not 0.0 < keep[0] <= keep[1] <= 1.0:
         raise ValueError(
             f"token_keep must be two shares (low, high) with 0 < low <= high <= 1, got {keep}"
+        )
+
+
+def check_dense_share(dense_share: float, token_drop: float = 0.0) -> None:
+    """Raise ``ValueError`` unless ``dense_share`` is in [0, 1] and, with ``token_drop``, does
+    not exceed the batch (the token-dropped samples come first, the dense share last).
+
+    Examples:
+        >>> from ac2vla_rl.models.vla import check_dense_share
+        >>> check_dense_share(0.3, token_drop=0.5)
+    """
+    if not 0.0 <= dense_share <= 1.0:
+        raise ValueError(f"dense_share must be in [0, 1], got {dense_share}")
+    if token_drop + dense_share > 1.0 + 1e-9:
+        raise ValueError(
+            f"token_drop {token_drop} + dense_share {dense_share} exceeds the batch (1.0): the "
+            "token-dropped samples and the dense ones must not overlap"
         )
 
 
@@ -528,6 +546,7 @@ class DenseVLA(nn.Module):
         layer_drop: float = 0.0,
         layer_drop_schedule: str = "linear",
         token_masks: str = "random",
+        dense_share: float = 0.0,
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -553,9 +572,15 @@ class DenseVLA(nn.Module):
         at every block), bypassed through the residual stream as the router's
         layer skipping is at inference (the same :meth:`gated_z` / :meth:`compacted_z` path).
         With both off nothing is drawn and the loss is the plain one, bit for bit.
+
+        ``dense_share`` (off at 0): the last ``round(dense_share * B)`` samples see neither
+        regulariser (every token, every block), so that a fixed share of each batch keeps
+        training the dense network the teacher is judged by; the regularised samples' draws
+        are the same as without it. ``token_drop + dense_share`` must not exceed 1.
         """
         check_token_drop(token_drop, token_keep)
         check_layer_drop(layer_drop)
+        check_dense_share(dense_share, token_drop)
         if token_keep_draw not in TOKEN_KEEP_DRAWS:
             raise ValueError(
                 f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
@@ -568,6 +593,9 @@ class DenseVLA(nn.Module):
                 b, self.config.n_layers, layer_drop, generator, layer_drop_schedule
             )
             layer_mask = layer_mask.to(batch["pixels"].device)
+            n_dense = round(dense_share * b)
+            if n_dense:  # the dense share: every block (its draws made all the same)
+                layer_mask[b - n_dense :] = True
         if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
