@@ -7,10 +7,13 @@ subsets of its vision tokens (keep 0.4) of three kinds, and with stochastic dept
 - ``spread``: the first 40% of :func:`~ac2vla_rl.models.router.spread_order` (evenly spread);
 - ``random``: uniform random subsets (:func:`~ac2vla_rl.models.vla.random_token_mask`);
 - ``content``: the top 40% by a random projection of the tokens
-  (:func:`~ac2vla_rl.models.vla.content_token_mask`), the kind of subset an untrained router's
-  scores pick (``<W_v v_i, W_c c>`` projects each token onto one direction);
+  (:func:`~ac2vla_rl.models.vla.content_token_mask`), the kind of subset the keep scores
+  ``<W_v v_i, W_c c>`` alone pick (each token projected onto one direction);
 - ``router``: the subsets an untrained router picks (``--router none --mode tokens``, as the
-  closed-loop tolerance table runs it; previous action and step index zero);
+  closed-loop tolerance table runs it; previous action and step index zero). Since 2026-12-20
+  it has the per-position logits distillation starts from (``RouterConfig.position_bias``), so
+  its subsets are spread ones modulated by content; the figures in
+  ``results/teacher_offline_tolerance.json`` were measured before, without them;
 - ``layers``: each block skipped with probability 1/3 (about 2 of 6).
 
 It reports, per kind, the relative change of the cognition feature ``|z - z_dense| / |z_dense|``

@@ -15,7 +15,9 @@ teacher's shipped router brings its routing options and all run at the defaults)
 
 - ``dense``: the teacher as it is;
 - ``tokens-0.4``: 40% of the vision tokens kept on every step (``--mode tokens --keep-ratio 0.4
-  --router none``: the untrained router's top-k, hard compaction, RoPE-aligned positions);
+  --router none``: the untrained router's top-k, hard compaction, RoPE-aligned positions; the
+  untrained router is the one distillation starts from, whose per-position logits keep tokens
+  spread over the image, modulated by content);
 - ``tokens-0.4-cells``: the same with proportional attention (``--token-weighting cells``: each
   kept token counts for the dropped patches nearest to it, as token-dropout training runs it by
   default);

@@ -111,7 +111,7 @@ class RouterConfig:
     #: top-40 of the cognition token's attention). On by default, as distillation starts from
     #: it: without b_i an untrained router's scores project every token on one random
     #: direction, which keeps the plain table and drops the robot and the objects (the routers
-    #: before 2026-12-21 store ``False``)
+    #: before 2026-12-20 store ``False``)
     position_bias: bool = True
     #: the initial b_i run linearly from +scale (first in the spread order) to -scale (last)
     position_bias_scale: float = 2.0
