@@ -119,8 +119,12 @@ def summary_table(metrics: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def loss_plot(history: Sequence[Mapping[str, float]], path: str | os.PathLike) -> Path:
-    """The loss terms against the step, as a PNG (log scale)."""
+def loss_plot(
+    history: Sequence[Mapping[str, float]],
+    path: str | os.PathLike,
+    title: str = "router distillation",
+) -> Path:
+    """The loss terms against the step, as a PNG (log scale), titled ``title``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -139,7 +143,7 @@ def loss_plot(history: Sequence[Mapping[str, float]], path: str | os.PathLike) -
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss term")
-    ax.set_title("router distillation")
+    ax.set_title(title)
     ax.legend(fontsize=8, ncol=4)
     ax.grid(alpha=0.3)
     fig.tight_layout()
