@@ -214,3 +214,25 @@ def test_blind_policy_feeds_zero_images_and_leaves_the_rollout_untouched():
         env.close()
     assert min(sighted.seen) > 0 and max(blind.seen) == 0
     assert torch.equal(a["pixels"], b["pixels"])  # the recorded observations keep their images
+
+
+def test_the_resume_key_names_an_untrained_routers_config_and_leaves_dense_keys_as_before(
+    monkeypatch, tmp_path
+):
+    from ac2vla_rl.eval import evaluate as evaluate_module
+
+    keys = []
+
+    def fake(policy, task, **kw):
+        keys.append(kw["resume_key"])
+        return dict(
+            successes=0, episodes=1, success_rate=0.0, ci95=(0.0, 1.0), mean_length=1.0, wall_s=0.0
+        )
+
+    monkeypatch.setattr(evaluate_module, "evaluate_success", fake)
+    common = ["--tasks", "Lift", "--episodes", "1", "--out-dir", str(tmp_path), "--no-time-dense"]
+    evaluate_module.main(common)
+    evaluate_module.main([*common, "--mode", "tokens", "--router", "none"])
+    dense, routed = keys
+    assert "router_config" not in dense  # logs written before the key was added still resume
+    assert routed["router"] is None and routed["router_config"]["position_bias"] is True

@@ -156,13 +156,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict]:
         "checkpoint": file_digest(opts.checkpoint),
         "router": file_digest(router),
         "routing": r.to_dict() if routed else None,
-        # an untrained router is its config (and seed): a log of another one is not resumed
-        "router_config": base.model.router_config.to_dict() if routed else None,
         "blind": opts.blind,
         "ensemble": opts.ensemble,
         "compile": opts.compile,
         "perturb": opts.perturb,
     }
+    if routed:  # an untrained router is its config: a log of another one is not resumed
+        resume_key["router_config"] = base.model.router_config.to_dict()
     results = {}
     for task in opts.tasks:
         res = evaluate_success(
