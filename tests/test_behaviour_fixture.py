@@ -87,7 +87,7 @@ def _models(state: dict | None = None):
             d_model=32, n_heads=2, n_layers=4, head_width=32, head_heads=2, text_encoder="hashed"
         )
         teacher = DenseVLA(cfg).eval()
-        rc = RouterConfig(hidden=32, cache_bias_init=1.5)
+        rc = RouterConfig(hidden=32, cache_bias_init=1.5, position_bias=False)  # as recorded
         router = ActionPriorRouter(cfg, rc)
         vis = ActionPriorRouter(
             cfg, RouterConfig.from_dict({**rc.to_dict(), "action_context": False})

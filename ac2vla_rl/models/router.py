@@ -132,8 +132,15 @@ class RouterConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RouterConfig:
-        """From :meth:`to_dict`; unknown keys raise ``ValueError``."""
-        return dataclass_from_dict(cls, data)
+        """From :meth:`to_dict`; unknown keys raise ``ValueError``. A dict written before
+        ``position_bias`` existed (no such key) is a router without per-position logits.
+
+        Examples:
+            >>> from ac2vla_rl.models.router import RouterConfig
+            >>> RouterConfig.from_dict({"hidden": 32}).position_bias
+            False
+        """
+        return dataclass_from_dict(cls, {"position_bias": False, **data})
 
 
 class RouterOutput(NamedTuple):
