@@ -59,12 +59,14 @@ __all__ = [
     "BCResult",
     "END_KEY",
     "EPISODE_KEYS",
+    "check_ema_decay",
     "chunk_indices",
     "grow_vision_mixer",
     "options_from_dict",
     "random_shift",
     "step_generator",
     "train_bc",
+    "weight_average",
 ]
 
 #: where the episode index is looked for, in order (a ``SliceSampler``'s ``traj_key`` first)
@@ -366,6 +368,12 @@ class BCOptions:
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
         "0's frames twice as often per frame (none: uniform over frames)",
     )
+    ema_decay: float = _option(
+        0.0,
+        "exponential moving average of the weights (torch.optim.swa_utils.AveragedModel), "
+        "updated after every step with this decay, e.g. 0.999; the success check, the result "
+        "and pretrain.py's --out are the average, the trainer checkpoint keeps both (0: off)",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (stored in checkpoints)."""
@@ -435,20 +443,22 @@ def _set_rng_state(state: dict[str, Any]) -> None:
     )
 
 
-def _save(path, model, opt, step, opts, history) -> None:
-    """Write the trainer checkpoint (a ``"bc_trainer"`` checkpoint, also a policy checkpoint)."""
+def _save(path, model, opt, step, opts, history, ema=None) -> None:
+    """Write the trainer checkpoint (a ``"bc_trainer"`` checkpoint, also a policy checkpoint of
+    the trained, not the averaged, weights; the average rides in ``trainer["ema"]``)."""
+    trainer = {"step": step, "optimizer": opt.state_dict(), "rng": _rng_state()}
+    if ema is not None:
+        trainer["ema"] = {
+            "state_dict": ema.module.state_dict(),
+            "n_averaged": int(ema.n_averaged),
+        }
     save_checkpoint(
         path,
         "bc_trainer",
         config=model.config.to_dict(),
         state_dict=model.state_dict(),
         metadata={"trained_steps": step, "bc_options": opts.to_dict()},
-        trainer={
-            "step": step,
-            "optimizer": opt.state_dict(),
-            "rng": _rng_state(),
-            "history": history,
-        },
+        trainer={**trainer, "history": history},
     )
 
 
@@ -475,6 +485,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "layer_drop_schedule",
         "token_masks",
         "dense_share",
+        "ema_decay",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -526,8 +537,42 @@ def train_bc(
     opts = options or BCOptions()
     dataset, state = _initial_state(config, data, opts, instructions=instructions, resume=resume)
     _train_steps(state, dataset, opts, evaluate)
-    state.model.eval()
-    return BCResult(state.model, max(state.start, opts.steps), state.history, opts.checkpoint_path)
+    model = state.model if state.ema is None else state.ema.module
+    model.eval()
+    return BCResult(model, max(state.start, opts.steps), state.history, opts.checkpoint_path)
+
+
+def check_ema_decay(decay: float) -> None:
+    """Raise ``ValueError`` unless ``0 <= decay < 1`` (0: no weight average)."""
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(
+            f"ema_decay must be in [0, 1) (0 turns the weight average off, 0.999 averages over "
+            f"about the last 1000 steps), got {decay!r}"
+        )
+
+
+def weight_average(model: DenseVLA, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """An exponential moving average of ``model``'s parameters, ``avg <- decay * avg +
+    (1 - decay) * param`` at each ``update_parameters(model)`` (the first update copies them).
+
+    Its ``module`` is a :class:`DenseVLA` (buffers as ``model``'s when it was made; behaviour
+    cloning never changes them).
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.bc import weight_average
+        >>> lin = torch.nn.Linear(1, 1, bias=False)
+        >>> avg = weight_average(lin, 0.5)
+        >>> with torch.no_grad():
+        ...     _ = lin.weight.fill_(0.0); avg.update_parameters(lin)
+        ...     _ = lin.weight.fill_(2.0); avg.update_parameters(lin)
+        >>> avg.module.weight.item()
+        1.0
+    """
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    check_ema_decay(decay)
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
 
 
 @dataclass
@@ -538,6 +583,8 @@ class _TrainState:
     optimizer: torch.optim.Optimizer
     start: int = 0
     history: list[dict[str, float]] = field(default_factory=list)
+    #: the weight average (``opts.ema_decay > 0``), else None
+    ema: torch.optim.swa_utils.AveragedModel | None = None
 
 
 def _initial_state(
@@ -568,7 +615,8 @@ def _initial_state(
         model = DenseVLA(config, instructions)
         model.set_proprio_stats(*dataset.proprio_stats())
         model.to(opts.device)
-    return dataset, _TrainState(model, _make_optimizer(model, opts))
+    ema = weight_average(model, opts.ema_decay) if opts.ema_decay > 0 else None
+    return dataset, _TrainState(model, _make_optimizer(model, opts), ema=ema)
 
 
 def _trainer_checkpoint(opts: BCOptions, config: VLAConfig | None) -> dict[str, Any] | None:
@@ -597,6 +645,15 @@ def _resumed_state(saved: dict[str, Any], config: VLAConfig, opts: BCOptions) ->
     state = _TrainState(
         model, opt, int(saved["trainer"]["step"]), list(saved["trainer"]["history"])
     )
+    if opts.ema_decay > 0:
+        if "ema" not in saved["trainer"]:
+            raise ValueError(
+                "cannot resume a trainer checkpoint without a weight average with ema_decay > 0 "
+                "(resume with ema_decay=0, or start another --train-checkpoint)"
+            )
+        state.ema = weight_average(model, opts.ema_decay)
+        state.ema.module.load_state_dict(saved["trainer"]["ema"]["state_dict"])
+        state.ema.n_averaged.fill_(int(saved["trainer"]["ema"]["n_averaged"]))
     _set_rng_state(saved["trainer"]["rng"])
     return state
 
@@ -618,10 +675,11 @@ def _train_steps(
     state: _TrainState, dataset: BCDataset, opts: BCOptions, evaluate: Callable | None
 ) -> None:
     """Steps ``state.start .. opts.steps - 1``: log, check and checkpoint as ``opts`` says."""
-    model, opt, history = state.model, state.optimizer, state.history
+    model, opt, history, ema = state.model, state.optimizer, state.history, state.ema
     check_token_drop(opts.token_drop, opts.token_keep)
     check_layer_drop(opts.layer_drop)
     check_dense_share(opts.dense_share, opts.token_drop)
+    check_ema_decay(opts.ema_decay)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
     choices = {
@@ -676,6 +734,8 @@ def _train_steps(
         if opts.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), opts.grad_clip)
         opt.step()
+        if ema is not None:
+            ema.update_parameters(model)
         samples += opts.batch_size
         done = step + 1
         if done % opts.log_every == 0 or done == opts.steps:
@@ -688,10 +748,11 @@ def _train_steps(
             if bar is not None:
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}", samples_s=f"{rate:.1f}")
         if opts.eval_every and done % opts.eval_every == 0:
-            history.append({"step": done, **_closed_loop(model, opts, evaluate)})
+            judged = model if ema is None else ema.module
+            history.append({"step": done, **_closed_loop(judged, opts, evaluate)})
             model.train()
         if ckpt is not None and (done % opts.checkpoint_every == 0 or done == opts.steps):
-            _save(ckpt, model, opt, done, opts, history)
+            _save(ckpt, model, opt, done, opts, history, ema)
         if bar is not None:
             bar.update(1)
     if bar is not None:
