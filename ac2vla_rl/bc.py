@@ -137,7 +137,12 @@ class BCDataset:
         3
     """
 
-    def __init__(self, frames: TensorDictBase, chunk_index: torch.Tensor | None = None):
+    def __init__(
+        self,
+        frames: TensorDictBase,
+        chunk_index: torch.Tensor | None = None,
+        store: torch.Tensor | None = None,
+    ):
         missing = [k for k in ("pixels", "proprio", "task_id") if k not in frames.keys()]
         if chunk_index is None and "action_chunk" not in frames.keys():
             missing.append("action_chunk (or action + an episode index)")
@@ -145,6 +150,8 @@ class BCDataset:
             raise KeyError(f"BC data is missing {', '.join(missing)}")
         self.frames = frames
         self.chunk_index = chunk_index
+        #: which of the concatenated datasets each frame came from (:meth:`concat`), else None
+        self.store = store
 
     @classmethod
     def from_source(
@@ -226,13 +233,16 @@ class BCDataset:
         keys = ["pixels", "proprio", "task_id"]
         keys.append("action" if datasets[0].chunk_index is not None else "action_chunk")
         frames = torch.cat([d.frames.select(*keys).to_tensordict() for d in datasets], dim=0)
+        store = torch.cat(
+            [torch.full((len(d),), i, dtype=torch.long) for i, d in enumerate(datasets)]
+        )
         if datasets[0].chunk_index is None:
-            return cls(frames)
+            return cls(frames, store=store)
         offsets = torch.cumsum(torch.tensor([0] + [len(d) for d in datasets[:-1]]), 0)
         index = torch.cat(
             [d.chunk_index + int(o) for d, o in zip(datasets, offsets, strict=True)], dim=0
         )
-        return cls(frames, index)
+        return cls(frames, index, store)
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -368,6 +378,12 @@ class BCOptions:
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
         "0's frames twice as often per frame (none: uniform over frames)",
     )
+    store_weights: list[float] | None = _option(
+        None,
+        "sampling weight of each demonstration store's frames, in the order of pretrain.py's "
+        "--demos (BCDataset.concat's), multiplied with --task-weights', e.g. 1 0.5 draws the "
+        "second store's frames half as often per frame (none: uniform over frames)",
+    )
     ema_decay: float = _option(
         0.0,
         "exponential moving average of the weights (torch.optim.swa_utils.AveragedModel), "
@@ -476,6 +492,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "steps",
         "init_from",
         "task_weights",
+        "store_weights",
         "amp",
         "token_drop",
         "token_keep",
@@ -694,7 +711,7 @@ def _train_steps(
             )
     ckpt = opts.checkpoint_path
     model.train()
-    frame_weights = _frame_weights(dataset, opts.task_weights)
+    frame_weights = _frame_weights(dataset, opts.task_weights, opts.store_weights)
     dev_type = torch.device(opts.device).type
 
     bar = None
@@ -806,25 +823,43 @@ def grow_vision_mixer(model: DenseVLA, blocks: int, kernel: int = 5) -> DenseVLA
     return grown
 
 
-def _frame_weights(dataset: BCDataset, task_weights: Sequence[float] | None) -> torch.Tensor | None:
-    """Per-frame sampling weights from per-task weights (None: uniform)."""
-    if task_weights is None:
+def _frame_weights(
+    dataset: BCDataset,
+    task_weights: Sequence[float] | None,
+    store_weights: Sequence[float] | None = None,
+) -> torch.Tensor | None:
+    """Per-frame sampling weights: the frame's task weight times its store's (None: uniform)."""
+    if task_weights is None and store_weights is None:
         return None
-    w = torch.as_tensor([float(x) for x in task_weights], dtype=torch.double)
-    if w.dim() != 1 or w.numel() == 0 or bool((w < 0).any()) or not bool(torch.isfinite(w).all()):
-        raise ValueError(
-            f"task_weights must be a non-empty list of finite weights >= 0, got {task_weights}"
+    per_frame = torch.ones(len(dataset), dtype=torch.double)
+    if task_weights is not None:
+        task = dataset.frames["task_id"].reshape(len(dataset)).long()
+        per_frame = per_frame * _indexed_weights("task_weights", task_weights, task, "task ids")
+    if store_weights is not None:
+        store = dataset.store
+        if store is None:
+            store = torch.zeros(len(dataset), dtype=torch.long)  # one store
+        per_frame = per_frame * _indexed_weights(
+            "store_weights", store_weights, store, "demonstration stores (numbered from 0)"
         )
-    task = dataset.frames["task_id"].reshape(len(dataset)).long()
-    if int(task.max()) >= w.numel() or int(task.min()) < 0:
-        raise ValueError(
-            f"task_weights has {w.numel()} entries but the data holds task ids "
-            f"{int(task.min())}..{int(task.max())}"
-        )
-    per_frame = w[task]
     if float(per_frame.sum()) <= 0:
-        raise ValueError("task_weights give every frame of the data weight 0")
+        raise ValueError("task_weights and store_weights give every frame of the data weight 0")
     return per_frame
+
+
+def _indexed_weights(
+    name: str, weights: Sequence[float], index: torch.Tensor, what: str
+) -> torch.Tensor:
+    """``weights[index]``, checked: finite weights >= 0, one per index value present."""
+    w = torch.as_tensor([float(x) for x in weights], dtype=torch.double)
+    if w.dim() != 1 or w.numel() == 0 or bool((w < 0).any()) or not bool(torch.isfinite(w).all()):
+        raise ValueError(f"{name} must be a non-empty list of finite weights >= 0, got {weights}")
+    if int(index.max()) >= w.numel() or int(index.min()) < 0:
+        raise ValueError(
+            f"{name} has {w.numel()} entries but the data holds {what} "
+            f"{int(index.min())}..{int(index.max())}"
+        )
+    return w[index]
 
 
 def _closed_loop(model: DenseVLA, opts: BCOptions, evaluate) -> dict[str, float]:

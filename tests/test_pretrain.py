@@ -346,6 +346,26 @@ def test_task_weights_set_how_often_each_task_is_drawn():
         _frame_weights(data, [1, -1, 1, 1])
 
 
+def test_store_weights_set_how_often_each_concatenated_store_is_drawn():
+    from ac2vla_rl.bc import _frame_weights
+
+    one = BCDataset.from_source(demos(n_episodes=4), chunk_len=CFG.chunk_len)
+    two = BCDataset.from_source(demos(n_episodes=2), chunk_len=CFG.chunk_len)
+    data = BCDataset.concat([one, two])
+    assert data.store.tolist() == [0] * len(one) + [1] * len(two)
+    w = _frame_weights(data, None, [1, 0.5])
+    assert bool((w[: len(one)] == 1).all()) and bool((w[len(one) :] == 0.5).all())
+    # multiplied with the task weights
+    both = _frame_weights(data, [2, 1, 1, 1], [1, 0.5])
+    task = data.frames["task_id"].reshape(-1)
+    assert float(both[len(one) :][task[len(one) :] == 0][0]) == 1.0
+    assert float(both[: len(one)][task[: len(one)] == 0][0]) == 2.0
+    with pytest.raises(ValueError, match="store_weights has 1 entries"):
+        _frame_weights(data, None, [1])
+    with pytest.raises(ValueError, match="every frame"):
+        _frame_weights(data, None, [0, 0])
+
+
 def test_train_bc_draws_only_the_tasks_with_weight(monkeypatch):
     drawn = []
     get = BCDataset.get
