@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_pretrain import CFG, demos
+from _bc_data import CFG, demos
 
 import ac2vla_rl.bc as bc
 from ac2vla_rl.bc import BCDataset, BCOptions, train_bc, weight_average

@@ -146,7 +146,7 @@ def test_offline_tolerance_sees_no_change_when_every_token_is_kept():
     sys.path.insert(0, str(REPO / "experiments"))
     sys.path.insert(0, str(REPO / "tests"))
     import teacher_offline_tolerance as offline
-    from test_pretrain import CFG, demos
+    from _bc_data import CFG, demos
 
     from ac2vla_rl.bc import BCDataset
 

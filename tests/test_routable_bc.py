@@ -18,7 +18,7 @@ from ac2vla_rl.models.routed import RoutedVLA
 from ac2vla_rl.models.vla import random_token_mask, stochastic_depth_mask
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_pretrain import CFG, demos  # noqa: E402
+from _bc_data import CFG, demos  # noqa: E402
 from test_token_drop import _batch, _inputs  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))

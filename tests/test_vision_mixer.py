@@ -19,7 +19,7 @@ from ac2vla_rl.policy.dense import DenseVLAPolicy
 from ac2vla_rl.policy.routed import config_fingerprint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_pretrain import CFG, demos  # noqa: E402
+from _bc_data import CFG, demos  # noqa: E402
 from test_routable_bc import loss_arguments_seen  # noqa: E402
 from test_token_drop import _batch  # noqa: E402
 
