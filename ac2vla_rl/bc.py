@@ -30,6 +30,7 @@ import hashlib
 import math
 import random
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import MISSING, asdict, dataclass, field, replace
 from pathlib import Path
@@ -59,6 +60,7 @@ __all__ = [
     "BCResult",
     "END_KEY",
     "EPISODE_KEYS",
+    "check_amp",
     "check_ema_decay",
     "chunk_indices",
     "grow_vision_mixer",
@@ -568,6 +570,35 @@ def check_ema_decay(decay: float) -> None:
         )
 
 
+def cpu_has_native_bfloat16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX, as oneDNN reports it)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN: assume not
+        return False
+
+
+def check_amp(amp: bool, device: str | torch.device) -> None:
+    """Warn when bfloat16 autocast (``amp``) would run on a CPU without native bfloat16: there
+    every autocast matmul is emulated and a training step is many times slower (13 s against
+    0.6 s per step of the teacher's recipe on a 2-core AMD EPYC with AVX2 only).
+
+    Examples:
+        >>> import warnings
+        >>> from ac2vla_rl.bc import check_amp
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("error")
+        ...     check_amp(False, "cpu")  # autocast off: nothing to say
+    """
+    if amp and torch.device(device).type == "cpu" and not cpu_has_native_bfloat16():
+        warnings.warn(
+            f"--amp on a CPU without native bfloat16 (capability "
+            f"{torch.backends.cpu.get_cpu_capability()}, no AVX512-BF16/AMX): autocast is "
+            "emulated and each step is many times slower; train with --no-amp here",
+            stacklevel=2,
+        )
+
+
 def weight_average(model: DenseVLA, decay: float) -> torch.optim.swa_utils.AveragedModel:
     """An exponential moving average of ``model``'s parameters, ``avg <- decay * avg +
     (1 - decay) * param`` at each ``update_parameters(model)`` (the first update copies them).
@@ -697,6 +728,7 @@ def _train_steps(
     check_layer_drop(opts.layer_drop)
     check_dense_share(opts.dense_share, opts.token_drop)
     check_ema_decay(opts.ema_decay)
+    check_amp(opts.amp, opts.device)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
     choices = {

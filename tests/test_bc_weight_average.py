@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from _bc_data import CFG, demos
@@ -115,3 +117,15 @@ def test_weight_average_is_the_exponential_moving_average():
             avg.update_parameters(lin)
             expect = v if expect is None else 0.9 * expect + 0.1 * v
     torch.testing.assert_close(avg.module.weight, torch.full((1, 2), expect))
+
+
+def test_amp_on_a_cpu_without_native_bfloat16_warns_and_is_silent_otherwise(monkeypatch):
+    monkeypatch.setattr(bc, "cpu_has_native_bfloat16", lambda: False)
+    with pytest.warns(UserWarning, match="without native bfloat16"):
+        bc.check_amp(True, "cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        bc.check_amp(False, "cpu")  # autocast off
+        bc.check_amp(True, "cuda")  # not a CPU
+        monkeypatch.setattr(bc, "cpu_has_native_bfloat16", lambda: True)
+        bc.check_amp(True, "cpu")  # native bfloat16
