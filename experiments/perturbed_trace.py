@@ -6,10 +6,14 @@ policy's noise reseeded), on the perturbed suite by default, and writes a table 
 ``object-state``, first three values), their difference, and the action taken. The first line
 names the disturbance (its step and displacement). Where the object moved and the end
 effector keeps heading for the old position, the teacher did not see the move or did not act
-on it. Run from the repository root (about 30 s per Lift episode on one core)::
+on it. ``--swaps NEW:OLD ...`` also asks which input the action at step NEW follows: the
+mean first action (8 noise draws) on step NEW's observation, on it with step OLD's image
+(before the move) and on it with step OLD's ``proprio``. Run from the repository root (about
+30 s per Lift episode on one core)::
 
     python experiments/perturbed_trace.py --teacher ac2vla_rl/checkpoints/dense_teacher.pt \\
-        --task Lift --seed 40001 --out results/perturbed_trace/shipped_Lift_40001.txt
+        --task Lift --seed 40001 --swaps 20:16 24:16 \\
+        --out results/perturbed_trace/shipped_Lift_40001.txt
 """
 
 from __future__ import annotations
@@ -38,6 +42,10 @@ class TraceOptions:
     perturb: str = field(default="default", metadata={"help": "none, or the perturbed suite"})
     max_steps: int = field(default=150, metadata={"help": "episode step limit"})
     every: int = field(default=4, metadata={"help": "write every N-th step"})
+    swaps: list[str] = field(
+        default_factory=list,
+        metadata={"help": "NEW:OLD step pairs: the action at NEW with OLD's image or proprio"},
+    )
     out: str = field(default="", metadata={"help": "text file for the trace (none: print)"})
 
 
@@ -50,6 +58,36 @@ def trace_lines(td, every: int) -> list[str]:
     for t in range(0, td.shape[0], every):
         cells = (eef[t], obj[t], obj[t] - eef[t], act[t])
         lines.append(f"{t} | " + " | ".join(np.array2string(c, precision=3) for c in cells))
+    return lines
+
+
+def mean_action(policy: DenseVLAPolicy, obs, draws: int = 8) -> np.ndarray:
+    """The policy's first action on ``obs``, averaged over ``draws`` seeded noise draws."""
+    acts = []
+    for k in range(draws):
+        policy.reset_noise(1000 + k)
+        with torch.no_grad():
+            acts.append(policy(obs.clone())["action"])
+    return torch.stack(acts).mean(0).numpy()
+
+
+def swap_lines(policy: DenseVLAPolicy, td, swaps: list[str]) -> list[str]:
+    """For each ``"NEW:OLD"``: the mean action at step NEW on its own observation, with step
+    OLD's ``pixels`` and with step OLD's ``proprio`` (which input the action follows)."""
+    lines = ["swap NEW:OLD | action at NEW | with OLD's image | with OLD's proprio"]
+    for pair in swaps:
+        new, _, old = pair.partition(":")
+        if not (new.isdigit() and old.isdigit()) or max(int(new), int(old)) >= td.shape[0]:
+            raise ValueError(
+                f"--swaps takes NEW:OLD step pairs within the episode's {td.shape[0]} steps, "
+                f"got {pair!r}"
+            )
+        obs, before = td[int(new)], td[int(old)]
+        image, proprio = obs.clone(), obs.clone()
+        image["pixels"] = before["pixels"]
+        proprio["proprio"] = before["proprio"]
+        cells = [mean_action(policy, x) for x in (obs, image, proprio)]
+        lines.append(f"{pair} | " + " | ".join(np.array2string(c, precision=3) for c in cells))
     return lines
 
 
@@ -76,6 +114,8 @@ def main(opts: TraceOptions) -> list[str]:
         "length": int(td.shape[0]),
     }
     lines = [json.dumps(head), *trace_lines(td, opts.every)]
+    if opts.swaps:
+        lines += swap_lines(policy, td, opts.swaps)
     if opts.out:
         Path(opts.out).parent.mkdir(parents=True, exist_ok=True)
         Path(opts.out).write_text("\n".join(lines) + "\n")
