@@ -62,9 +62,11 @@ __all__ = [
     "EPISODE_KEYS",
     "check_amp",
     "check_ema_decay",
+    "check_proprio_perturbation",
     "chunk_indices",
     "grow_vision_mixer",
     "options_from_dict",
+    "perturb_proprio",
     "random_shift",
     "step_generator",
     "train_bc",
@@ -113,6 +115,55 @@ def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> 
     offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
     out = torch.stack([padded[i, :, y : y + h, x : x + w] for i, (y, x) in enumerate(offsets)])
     return out.round().to(pixels.dtype)
+
+
+def perturb_proprio(
+    proprio: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    *,
+    drop: float = 0.0,
+    noise: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Proprio augmentation, so that the image has to carry where the target is.
+
+    Each sample's whole ``proprio`` ``[B, P]`` is replaced by ``mean`` (the model's normalised
+    zero) with probability ``drop``; the others get Gaussian noise of ``noise`` times each
+    feature's ``std`` (the model's normalisation statistics). ``drop = noise = 0`` returns
+    ``proprio`` itself and draws nothing from ``generator``, so old recipes reproduce bit for bit.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.bc import perturb_proprio
+        >>> p = torch.ones(4, 3)
+        >>> perturb_proprio(p, torch.zeros(3), torch.ones(3)) is p
+        True
+        >>> perturb_proprio(p, torch.zeros(3), torch.ones(3), drop=1.0).abs().sum().item()
+        0.0
+    """
+    check_proprio_perturbation(drop, noise)
+    if drop == 0.0 and noise == 0.0:
+        return proprio
+    out = proprio.float()
+    mean = mean.to(out).reshape(1, -1)
+    std = std.to(out).reshape(1, -1)
+    if noise > 0.0:
+        eps = torch.randn(out.shape, generator=generator).to(out)
+        out = out + noise * std * eps
+    if drop > 0.0:
+        dropped = (torch.rand(out.shape[0], generator=generator) < drop).to(out.device)
+        out = torch.where(dropped[:, None], mean.expand_as(out), out)
+    return out.to(proprio.dtype)
+
+
+def check_proprio_perturbation(drop: float, noise: float) -> None:
+    """Raise ``ValueError`` unless ``0 <= drop <= 1`` and ``noise >= 0`` (finite)."""
+    if not (0.0 <= drop <= 1.0 and 0.0 <= noise < math.inf):
+        raise ValueError(
+            f"proprio_drop must be in [0, 1] and proprio_noise a finite value >= 0 (0 turns "
+            f"each off), got proprio_drop={drop!r}, proprio_noise={noise!r}"
+        )
 
 
 def step_generator(seed: int, step: int) -> torch.Generator:
@@ -386,6 +437,16 @@ class BCOptions:
         "--demos (BCDataset.concat's), multiplied with --task-weights', e.g. 1 0.5 draws the "
         "second store's frames half as often per frame (none: uniform over frames)",
     )
+    proprio_drop: float = _option(
+        0.0,
+        "share of samples whose whole proprio is replaced by its mean (the normalised zero), so "
+        "that the image has to say where the target is (0: off)",
+    )
+    proprio_noise: float = _option(
+        0.0,
+        "Gaussian noise on the other samples' proprio, in units of each feature's standard "
+        "deviation over the demonstrations (0: off)",
+    )
     ema_decay: float = _option(
         0.0,
         "exponential moving average of the weights (torch.optim.swa_utils.AveragedModel), "
@@ -505,6 +566,8 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "token_masks",
         "dense_share",
         "ema_decay",
+        "proprio_drop",
+        "proprio_noise",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -728,6 +791,7 @@ def _train_steps(
     check_layer_drop(opts.layer_drop)
     check_dense_share(opts.dense_share, opts.token_drop)
     check_ema_decay(opts.ema_decay)
+    check_proprio_perturbation(opts.proprio_drop, opts.proprio_noise)
     check_amp(opts.amp, opts.device)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
@@ -761,6 +825,14 @@ def _train_steps(
             idx = torch.multinomial(frame_weights, opts.batch_size, replacement=True, generator=gen)
         batch = dataset.get(idx)
         batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
+        batch["proprio"] = perturb_proprio(
+            batch["proprio"],
+            model.proprio_mean.cpu(),
+            model.proprio_std.cpu(),
+            drop=opts.proprio_drop,
+            noise=opts.proprio_noise,
+            generator=gen,
+        )
         batch = batch.to(opts.device)
         lr = _lr_at(opts, step)
         for group in opt.param_groups:
