@@ -71,18 +71,32 @@ def mean_action(policy: DenseVLAPolicy, obs, draws: int = 8) -> np.ndarray:
     return torch.stack(acts).mean(0).numpy()
 
 
+def parse_swaps(swaps: list[str], steps: int) -> list[tuple[int, int]]:
+    """``"NEW:OLD"`` strings as ``(new, old)`` step pairs, each below ``steps``; checked before
+    the episode runs, so a bad pair costs no rollout.
+
+    Examples:
+        >>> parse_swaps(["20:16", "24:16"], 150)
+        [(20, 16), (24, 16)]
+    """
+    pairs = []
+    for pair in swaps:
+        new, _, old = pair.partition(":")
+        if not (new.isdigit() and old.isdigit()) or max(int(new), int(old)) >= steps:
+            raise ValueError(
+                f"--swaps takes NEW:OLD pairs of step indices below {steps} (e.g. 20:16), "
+                f"got {pair!r}"
+            )
+        pairs.append((int(new), int(old)))
+    return pairs
+
+
 def swap_lines(policy: DenseVLAPolicy, td, swaps: list[str]) -> list[str]:
     """For each ``"NEW:OLD"``: the mean action at step NEW on its own observation, with step
     OLD's ``pixels`` and with step OLD's ``proprio`` (which input the action follows)."""
     lines = ["swap NEW:OLD | action at NEW | with OLD's image | with OLD's proprio"]
-    for pair in swaps:
-        new, _, old = pair.partition(":")
-        if not (new.isdigit() and old.isdigit()) or max(int(new), int(old)) >= td.shape[0]:
-            raise ValueError(
-                f"--swaps takes NEW:OLD step pairs within the episode's {td.shape[0]} steps, "
-                f"got {pair!r}"
-            )
-        obs, before = td[int(new)], td[int(old)]
+    for (new, old), pair in zip(parse_swaps(swaps, td.shape[0]), swaps, strict=True):
+        obs, before = td[new], td[old]
         image, proprio = obs.clone(), obs.clone()
         image["pixels"] = before["pixels"]
         proprio["proprio"] = before["proprio"]
@@ -94,6 +108,7 @@ def swap_lines(policy: DenseVLAPolicy, td, swaps: list[str]) -> list[str]:
 def main(opts: TraceOptions) -> list[str]:
     """Run the episode and return (and write to ``opts.out``) the trace's lines."""
     torch.set_num_threads(1)
+    parse_swaps(opts.swaps, opts.max_steps)  # a bad pair fails now, not after the episode
     policy = DenseVLAPolicy.from_checkpoint(opts.teacher)
     perturb = None if opts.perturb == "none" else opts.perturb
     env = make_eval_env(opts.task, perturb=perturb, max_steps=opts.max_steps)

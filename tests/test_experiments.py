@@ -160,3 +160,18 @@ def test_offline_tolerance_sees_no_change_when_every_token_is_kept():
         assert full[f"z_change_{kind}"] < 1e-3 and full[f"action_change_{kind}"] < 1e-6
         assert half[f"z_change_{kind}"] > 1e-3
     assert full["z_change_layers"] > 1e-3  # a third of the blocks skipped
+
+
+def test_perturbed_trace_refuses_a_bad_swap_before_running_the_episode(tmp_path):
+    # a missing teacher would fail later: the bad pair must be what is reported
+    done = recipe(
+        "perturbed_trace",
+        "--teacher",
+        str(tmp_path / "none.pt"),
+        "--swaps",
+        "20-16",
+        check=False,
+    )
+    assert done.returncode != 0
+    assert "--swaps takes NEW:OLD pairs" in done.stderr + done.stdout
+    assert "none.pt" not in done.stderr + done.stdout
