@@ -111,38 +111,51 @@ def parse_teachers(specs: list[str]) -> dict[str, str]:
 
 
 def _cell(folder: Path, tasks: list[str]) -> dict | None:
-    """Success per task and pooled from the one summary per task in ``folder``; None if any
-    task is missing."""
-    per_task = {}
+    """Success per task and pooled over the tasks with one summary in ``folder``; ``missing``
+    lists the tasks without one (a stopped run); None when no task has one."""
+    per_task, missing = {}, []
     for task in tasks:
         found = sorted(folder.glob(f"{task}_*.json"))
         if len(found) != 1:
-            return None
+            missing.append(task)
+            continue
         r = json.loads(found[0].read_text())
         per_task[task] = {"successes": r["successes"], "episodes": r["episodes"]}
+    if not per_task:
+        return None
     k = sum(v["successes"] for v in per_task.values())
     n = sum(v["episodes"] for v in per_task.values())
-    return {"tasks": per_task, "successes": k, "episodes": n, "ci95": list(wilson_interval(k, n))}
+    cell = {"tasks": per_task, "successes": k, "episodes": n, "ci95": list(wilson_interval(k, n))}
+    return {**cell, "missing": missing} if missing else cell
+
+
+def _cell_text(c: dict, d: dict | None, tasks: list[str], setting: str) -> str:
+    """``"16 / 13 / 9 / 13 (51/80 = 64%, -3)"``: a task not run is ``-`` and the pooled figure
+    covers only the tasks run (``partial``); the difference to dense only when both cover the
+    same tasks."""
+    per = " / ".join(
+        str(c["tasks"][task]["successes"]) if task in c["tasks"] else "-" for task in tasks
+    )
+    text = f"{per} ({c['successes']}/{c['episodes']} = {100 * c['successes'] / c['episodes']:.0f}%"
+    if "missing" in c:
+        return text + f", partial: {len(c['tasks'])} of {len(tasks)} tasks)"
+    if d is not None and setting != "dense" and "missing" not in d:
+        text += f", {100 * (c['successes'] / c['episodes'] - d['successes'] / d['episodes']):+.0f}"
+    return text + ")"
 
 
 def summarize(out: Path, teachers: list[str], settings: list[str], tasks: list[str]) -> str:
     """``summary.json`` and the Markdown table from the folders under ``out``."""
     cells = {t: {s: _cell(out / t / s, tasks) for s in settings} for t in teachers}
+    out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(cells, indent=2) + "\n")
     head = "| setting | " + " | ".join(f"{t}: {' / '.join(tasks)} (all)" for t in teachers)
     lines = [head + " |", "|---|" + "---|" * len(teachers)]
     for s in settings:
         row = [s]
         for t in teachers:
-            c, d = cells[t][s], cells[t].get("dense")
-            if c is None:
-                row.append("not run")
-                continue
-            per = " / ".join(str(c["tasks"][task]["successes"]) for task in tasks)
-            text = f"{per} ({c['successes']}/{c['episodes']} = {100 * c['successes'] / c['episodes']:.0f}%"
-            if d is not None and s != "dense":
-                text += f", {100 * (c['successes'] / c['episodes'] - d['successes'] / d['episodes']):+.0f}"
-            row.append(text + ")")
+            c = cells[t][s]
+            row.append("not run" if c is None else _cell_text(c, cells[t].get("dense"), tasks, s))
         lines.append("| " + " | ".join(row) + " |")
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")

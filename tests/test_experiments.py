@@ -175,3 +175,20 @@ def test_perturbed_trace_refuses_a_bad_swap_before_running_the_episode(tmp_path)
     assert done.returncode != 0
     assert "--swaps takes NEW:OLD pairs" in done.stderr + done.stdout
     assert "none.pt" not in done.stderr + done.stdout
+
+
+def test_teacher_tolerance_shows_a_stopped_run_as_partial_not_as_not_run(tmp_path):
+    out = tmp_path / "tol"
+    for teacher, tasks in {"a": ["Lift", "Stack"], "b": ["Lift", "Stack", "Door"]}.items():
+        (out / teacher / "dense").mkdir(parents=True)
+        for i, task in enumerate(tasks):
+            result = {"successes": 10 + i, "episodes": 20}
+            (out / teacher / "dense" / f"{task}_sighted.json").write_text(json.dumps(result))
+    flags = ["--out-dir", str(out), "--summarize-only", "--settings", "dense"]
+    done = recipe(
+        "teacher_tolerance", *flags, "--tasks", "Lift", "Stack", "Door", "--teachers", "a=x", "b=x"
+    )
+    assert "| 10 / 11 / - (21/40 = 52%, partial: 2 of 3 tasks) |" in done.stdout
+    assert "| 10 / 11 / 12 (33/60 = 55%) |" in done.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["a"]["dense"]["missing"] == ["Door"] and "missing" not in summary["b"]["dense"]
