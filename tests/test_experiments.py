@@ -192,3 +192,18 @@ def test_teacher_tolerance_shows_a_stopped_run_as_partial_not_as_not_run(tmp_pat
     assert "| 10 / 11 / 12 (33/60 = 55%) |" in done.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["a"]["dense"]["missing"] == ["Door"] and "missing" not in summary["b"]["dense"]
+
+
+def test_input_reliance_asks_every_teacher_on_the_same_expert_states(teacher, tmp_path):
+    out = tmp_path / "ir.json"
+    flags = ["--teachers", f"a={teacher}", f"b={teacher}", "--seeds", "40001", "3"]
+    flags += ["--offsets", "2", "--draws", "1", "--max-steps", "30", "--out", str(out)]
+    recipe("input_reliance", *flags)
+    summary = json.loads(out.read_text())
+    a, b = summary["teachers"]["a"], summary["teachers"]["b"]
+    assert [r["seed"] for r in a["rows"]] == [r["seed"] for r in b["rows"]]
+    assert len(a["rows"]) + len(summary["skipped_seeds"]) == 2
+    assert a["rows"] and a["image_change"] == b["image_change"] >= 0  # same teacher, same states
+    assert summary["expert_action_change"] > 0
+    short = recipe("input_reliance", *flags[:-6], "--max-steps", "4", "--out", str(out))
+    assert json.loads(out.read_text())["skipped_seeds"] == [40001, 3], short.stdout
