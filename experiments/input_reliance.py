@@ -112,7 +112,13 @@ def main(opts: RelianceOptions) -> dict:
             expert_change.append(float((td["action"][new, :3] - td["action"][old, :3]).norm()))
             for name, policy in policies.items():
                 rows[name].append(
-                    {"seed": seed, "offset": k, **swap_changes(policy, td, new, old, opts.draws)}
+                    {
+                        "seed": seed,
+                        "offset": k,
+                        "event_step": event.step,
+                        "moved_m": round(event.moved, 4),
+                        **swap_changes(policy, td, new, old, opts.draws),
+                    }
                 )
     summary = {
         "task": opts.task,
