@@ -51,7 +51,11 @@ class RelianceOptions:
         metadata={"help": "episode seeds (selection seeds)"},
     )
     offsets: list[int] = field(
-        default_factory=lambda: [3, 7], metadata={"help": "steps after the move that are asked"}
+        default_factory=lambda: [3, 7],
+        metadata={
+            "help": "steps after the move that are asked (1: the first observation that shows "
+            "it; the move happens before the action of its step)"
+        },
     )
     draws: int = field(default=4, metadata={"help": "noise draws per mean action"})
     max_steps: int = field(default=150, metadata={"help": "episode step limit"})
@@ -87,7 +91,7 @@ def swap_changes(policy: DenseVLAPolicy, td, new: int, old: int, draws: int) -> 
 
 def main(opts: RelianceOptions) -> dict:
     """Run the episodes, ask every teacher, return (and write to ``opts.out``) the summary."""
-    if min(opts.offsets, default=0) < 1 or opts.draws < 1:
+    if min(opts.offsets, default=1) < 1 or opts.draws < 1:
         raise ValueError(
             f"--offsets takes steps >= 1 after the move and --draws >= 1, got {opts.offsets} "
             f"and {opts.draws}"
