@@ -30,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from perturbed_trace import mean_action  # noqa: E402
+from teacher_tolerance import parse_teachers  # noqa: E402
 
 from ac2vla_rl.cli import parse_options, run_cli  # noqa: E402
 from ac2vla_rl.envs.experts import ScriptedExpert  # noqa: E402
@@ -97,7 +98,7 @@ def main(opts: RelianceOptions) -> dict:
             f"and {opts.draws}"
         )
     torch.set_num_threads(1)
-    teachers = dict(spec.partition("=")[::2] for spec in opts.teachers)
+    teachers = parse_teachers(opts.teachers)
     policies = {name: DenseVLAPolicy.from_checkpoint(path) for name, path in teachers.items()}
     sizes = {p.model.config.image_size for p in policies.values()}
     if len(sizes) != 1:
