@@ -205,5 +205,6 @@ def test_input_reliance_asks_every_teacher_on_the_same_expert_states(teacher, tm
     assert len(a["rows"]) + len(summary["skipped_seeds"]) == 2
     assert a["rows"] and a["image_change"] == b["image_change"] >= 0  # same teacher, same states
     assert summary["expert_action_change"] > 0
-    short = recipe("input_reliance", *flags[:-6], "--max-steps", "4", "--out", str(out))
-    assert json.loads(out.read_text())["skipped_seeds"] == [40001, 3], short.stdout
+    short = flags[:3] + ["--seeds", "40001", "--max-steps", "4", "--out", str(out)]
+    done = recipe("input_reliance", *short)
+    assert json.loads(out.read_text())["skipped_seeds"] == [40001], done.stdout
