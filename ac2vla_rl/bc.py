@@ -63,11 +63,13 @@ __all__ = [
     "check_amp",
     "check_ema_decay",
     "check_proprio_perturbation",
+    "check_recovery_weight",
     "chunk_indices",
     "grow_vision_mixer",
     "options_from_dict",
     "perturb_proprio",
     "random_shift",
+    "recovery_age",
     "step_generator",
     "train_bc",
     "weight_average",
@@ -77,6 +79,8 @@ __all__ = [
 EPISODE_KEYS: tuple = ("episode", "episode_id", "episode_index", ("collector", "traj_ids"))
 #: episode ends, used when no episode index is stored
 END_KEY = ("next", "done")
+#: the scripted expert's phase per frame (:class:`~ac2vla_rl.envs.experts.Phase`)
+PHASE_KEY = "expert_phase"
 
 
 def chunk_indices(episode: torch.Tensor, chunk_len: int) -> torch.Tensor:
@@ -172,12 +176,63 @@ def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
 
 
+def recovery_age(phase: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
+    """Steps since the expert last gave up a grasp in the frame's episode, ``-1`` where it never did.
+
+    A *recovery* starts at a frame whose expert phase (:class:`~ac2vla_rl.envs.experts.Phase`)
+    went back from the previous frame's: to an earlier phase (``DESCEND`` -> ``APPROACH`` when
+    the object moved from under the gripper, ``GRASP`` -> ``DESCEND``, ``LOWER`` -> ``MOVE``),
+    or to ``RETREAT`` from ``DESCEND`` or ``GRASP``. ``RETREAT`` -> ``APPROACH`` is the way on
+    after a retreat, not a new recovery. Those frames are rare (the disturbance comes once per
+    episode) and are where the teacher has to act on the image; ``BCOptions.recovery_weight``
+    draws the first ``recovery_len`` frames of each more often.
+
+    Args:
+        phase: int ``[N]`` expert phases, frames of one episode contiguous and in order.
+        episode: int ``[N]`` episode index per frame.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.bc import recovery_age
+        >>> phase = torch.tensor([0, 1, 1, 0, 0, 1, 2, 0, 1])
+        >>> episode = torch.tensor([0, 0, 0, 0, 0, 0, 0, 1, 1])
+        >>> recovery_age(phase, episode).tolist()
+        [-1, -1, -1, 0, 1, 2, 3, -1, -1]
+    """
+    from ac2vla_rl.envs.experts import Phase
+
+    phase, episode = phase.reshape(-1).long(), episode.reshape(-1).long()
+    if phase.shape != episode.shape:
+        raise ValueError(f"phase {tuple(phase.shape)} and episode {tuple(episode.shape)} differ")
+    age = torch.full_like(phase, -1)
+    if phase.numel() < 2:
+        return age
+    prev, cur = phase[:-1], phase[1:]
+    same = episode[1:] == episode[:-1]
+    back = (cur < prev) & (prev != int(Phase.RETREAT))
+    gave_up = (cur == int(Phase.RETREAT)) & (
+        (prev == int(Phase.DESCEND)) | (prev == int(Phase.GRASP))
+    )
+    start = torch.zeros_like(phase, dtype=torch.bool)
+    start[1:] = same & (back | gave_up)
+    new_episode = torch.ones_like(start)
+    new_episode[1:] = ~same
+    # the latest event at or before each frame, a recovery start (odd code) or an episode's
+    # first frame (even code): a running max of 2 * index (+ 1 for a start)
+    idx = torch.arange(phase.numel())
+    code = torch.where(start, 2 * idx + 1, torch.where(new_episode, 2 * idx, -1))
+    last = torch.cummax(code, 0).values
+    return torch.where(last % 2 == 1, idx - last // 2, age)
+
+
 class BCDataset:
     """Frames and their action-chunk targets, indexed by ``get(indices)``.
 
     Holds the source tensordict (``pixels``, ``proprio``, ``task_id``, and ``action`` or
     ``action_chunk``; memory-mapped storage stays memory-mapped) and, when the chunks are not
-    stored, the ``[N, H+1]`` action indices from :func:`chunk_indices`.
+    stored, the ``[N, H+1]`` action indices from :func:`chunk_indices`. ``recovery`` is each
+    frame's :func:`recovery_age` when the frames carry the expert's phase (``-1``: none), else
+    None.
 
     Examples:
         >>> import torch
@@ -195,6 +250,7 @@ class BCDataset:
         frames: TensorDictBase,
         chunk_index: torch.Tensor | None = None,
         store: torch.Tensor | None = None,
+        recovery: torch.Tensor | None = None,
     ):
         missing = [k for k in ("pixels", "proprio", "task_id") if k not in frames.keys()]
         if chunk_index is None and "action_chunk" not in frames.keys():
@@ -205,6 +261,13 @@ class BCDataset:
         self.chunk_index = chunk_index
         #: which of the concatenated datasets each frame came from (:meth:`concat`), else None
         self.store = store
+        if recovery is not None and recovery.shape != (frames.shape[0],):
+            raise ValueError(
+                f"recovery must hold one age per frame ({frames.shape[0]}), got "
+                f"{tuple(recovery.shape)}"
+            )
+        #: steps since the frame's recovery started (:func:`recovery_age`), -1: none; or None
+        self.recovery = recovery
 
     @classmethod
     def from_source(
@@ -245,7 +308,10 @@ class BCDataset:
                 f"{EPISODE_KEYS}, episode_key=..., or {END_KEY}); found keys "
                 f"{list(frames.keys(True))}"
             )
-        return cls(frames, chunk_indices(episode, chunk_len))
+        recovery = None
+        if PHASE_KEY in frames.keys():
+            recovery = recovery_age(frames.get(PHASE_KEY), episode)
+        return cls(frames, chunk_indices(episode, chunk_len), recovery=recovery)
 
     @classmethod
     def concat(cls, datasets: Sequence[BCDataset]) -> BCDataset:
@@ -289,13 +355,23 @@ class BCDataset:
         store = torch.cat(
             [torch.full((len(d),), i, dtype=torch.long) for i, d in enumerate(datasets)]
         )
+        recovery = None
+        if any(d.recovery is not None for d in datasets):
+            recovery = torch.cat(
+                [
+                    d.recovery
+                    if d.recovery is not None
+                    else torch.full((len(d),), -1, dtype=torch.long)
+                    for d in datasets
+                ]
+            )
         if datasets[0].chunk_index is None:
-            return cls(frames, store=store)
+            return cls(frames, store=store, recovery=recovery)
         offsets = torch.cumsum(torch.tensor([0] + [len(d) for d in datasets[:-1]]), 0)
         index = torch.cat(
             [d.chunk_index + int(o) for d, o in zip(datasets, offsets, strict=True)], dim=0
         )
-        return cls(frames, index, store)
+        return cls(frames, index, store, recovery)
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -447,6 +523,15 @@ class BCOptions:
         "Gaussian noise on the other samples' proprio, in units of each feature's standard "
         "deviation over the demonstrations (0: off)",
     )
+    recovery_weight: float = _option(
+        1.0,
+        "sampling weight of the first --recovery-len frames of each recovery (the expert going "
+        "back a phase, e.g. when the object moved from under the gripper; "
+        "ac2vla_rl.bc.recovery_age), multiplied with the task and store weights (1: off)",
+    )
+    recovery_len: int = _option(
+        12, "frames from a recovery's start that --recovery-weight applies to"
+    )
     ema_decay: float = _option(
         0.0,
         "exponential moving average of the weights (torch.optim.swa_utils.AveragedModel), "
@@ -568,6 +653,8 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "ema_decay",
         "proprio_drop",
         "proprio_noise",
+        "recovery_weight",
+        "recovery_len",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -792,6 +879,7 @@ def _train_steps(
     check_dense_share(opts.dense_share, opts.token_drop)
     check_ema_decay(opts.ema_decay)
     check_proprio_perturbation(opts.proprio_drop, opts.proprio_noise)
+    check_recovery_weight(opts.recovery_weight, opts.recovery_len)
     check_amp(opts.amp, opts.device)
     if opts.token_weighting not in ("cells", "none"):
         raise ValueError(f"token_weighting must be cells or none, got {opts.token_weighting!r}")
@@ -807,7 +895,9 @@ def _train_steps(
             )
     ckpt = opts.checkpoint_path
     model.train()
-    frame_weights = _frame_weights(dataset, opts.task_weights, opts.store_weights)
+    frame_weights = _frame_weights(
+        dataset, opts.task_weights, opts.store_weights, opts.recovery_weight, opts.recovery_len
+    )
     dev_type = torch.device(opts.device).type
 
     bar = None
@@ -927,13 +1017,42 @@ def grow_vision_mixer(model: DenseVLA, blocks: int, kernel: int = 5) -> DenseVLA
     return grown
 
 
+def check_recovery_weight(weight: float, length: int) -> None:
+    """``recovery_weight`` finite and > 0, ``recovery_len`` >= 1, else a ValueError saying so.
+
+    Examples:
+        >>> from ac2vla_rl.bc import check_recovery_weight
+        >>> check_recovery_weight(1.0, 12)
+        >>> check_recovery_weight(0.0, 12)
+        Traceback (most recent call last):
+        ...
+        ValueError: recovery_weight must be a finite weight > 0 (1: off) and recovery_len an integer >= 1, got recovery_weight=0.0, recovery_len=12
+    """
+    ok_weight = isinstance(weight, int | float) and math.isfinite(weight) and weight > 0
+    ok_len = isinstance(length, int) and not isinstance(length, bool) and length >= 1
+    if not (ok_weight and ok_len):
+        raise ValueError(
+            "recovery_weight must be a finite weight > 0 (1: off) and recovery_len an integer "
+            f">= 1, got recovery_weight={weight!r}, recovery_len={length!r}"
+        )
+
+
 def _frame_weights(
     dataset: BCDataset,
     task_weights: Sequence[float] | None,
     store_weights: Sequence[float] | None = None,
+    recovery_weight: float = 1.0,
+    recovery_len: int = 12,
 ) -> torch.Tensor | None:
-    """Per-frame sampling weights: the frame's task weight times its store's (None: uniform)."""
-    if task_weights is None and store_weights is None:
+    """Per-frame sampling weights: the frame's task weight times its store's, times
+    ``recovery_weight`` in a recovery's first ``recovery_len`` frames (None: uniform)."""
+    recovery = recovery_weight != 1.0
+    if recovery and dataset.recovery is None:
+        raise ValueError(
+            "recovery_weight needs the expert's phase per frame (the demonstration stores of "
+            "train/collect.py hold it as expert_phase); this data has none"
+        )
+    if task_weights is None and store_weights is None and not recovery:
         return None
     per_frame = torch.ones(len(dataset), dtype=torch.double)
     if task_weights is not None:
@@ -946,6 +1065,10 @@ def _frame_weights(
         per_frame = per_frame * _indexed_weights(
             "store_weights", store_weights, store, "demonstration stores (numbered from 0)"
         )
+    if recovery:
+        age = dataset.recovery
+        in_window = (age >= 0) & (age < recovery_len)
+        per_frame = torch.where(in_window, per_frame * float(recovery_weight), per_frame)
     if float(per_frame.sum()) <= 0:
         raise ValueError("task_weights and store_weights give every frame of the data weight 0")
     return per_frame
