@@ -34,8 +34,10 @@ CFG = VLAConfig(
 )
 
 
-def demos(n_episodes: int = 3, length: int = 5) -> ReplayBuffer:
-    """A tiny synthetic demo buffer: episodes of ``length`` frames, actions set by the image."""
+def demos(n_episodes: int = 3, length: int = 5, phase: list[int] | None = None) -> ReplayBuffer:
+    """A tiny synthetic demo buffer: episodes of ``length`` frames, actions set by the image;
+    with ``phase`` (``length`` expert phases), every episode's frames carry those as
+    ``expert_phase``."""
     g = torch.Generator().manual_seed(0)
     n = n_episodes * length
     pixels = torch.randint(0, 256, (n, 3, 16, 16), dtype=torch.uint8, generator=g)
@@ -53,6 +55,8 @@ def demos(n_episodes: int = 3, length: int = 5) -> ReplayBuffer:
         },
         [n],
     )
+    if phase is not None:
+        td["expert_phase"] = torch.tensor(list(phase) * n_episodes)[:, None]
     rb = ReplayBuffer(
         storage=LazyTensorStorage(n), sampler=SliceSampler(slice_len=2, traj_key="episode")
     )
