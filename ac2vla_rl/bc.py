@@ -906,6 +906,8 @@ def _train_steps(
 
         bar = tqdm(total=opts.steps, initial=state.start, desc="bc", dynamic_ncols=True)
     n = len(dataset)
+    # the normalisation perturb_proprio uses: fixed buffers, read once
+    proprio_mean, proprio_std = model.proprio_mean.cpu(), model.proprio_std.cpu()
     t_last, samples = time.perf_counter(), 0
     for step in range(state.start, opts.steps):
         gen = step_generator(opts.seed, step)
@@ -917,8 +919,8 @@ def _train_steps(
         batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
         batch["proprio"] = perturb_proprio(
             batch["proprio"],
-            model.proprio_mean.cpu(),
-            model.proprio_std.cpu(),
+            proprio_mean,
+            proprio_std,
             drop=opts.proprio_drop,
             noise=opts.proprio_noise,
             generator=gen,

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from perturbed_trace import mean_action  # noqa: E402
+from perturbed_trace import mean_action, swapped_observations  # noqa: E402
 from teacher_tolerance import parse_teachers  # noqa: E402
 
 from ac2vla_rl.cli import parse_options, run_cli  # noqa: E402
@@ -77,12 +77,8 @@ def expert_episode(task: str, seed: int, max_steps: int, image_size: int = 84):
 
 def swap_changes(policy: DenseVLAPolicy, td, new: int, old: int, draws: int) -> dict:
     """The norms (xyz) of the action change at ``new`` when ``old``'s image or proprio is put in."""
-    obs = td[new]
-    image, proprio = obs.clone(), obs.clone()
-    image["pixels"] = td[old]["pixels"]
-    proprio["proprio"] = td[old]["proprio"]
     own, with_image, with_proprio = (
-        mean_action(policy, x, draws)[:3] for x in (obs, image, proprio)
+        mean_action(policy, x, draws)[:3] for x in swapped_observations(td, new, old)
     )
     return {
         "image": float(np.linalg.norm(with_image - own)),

@@ -91,16 +91,22 @@ def parse_swaps(swaps: list[str], steps: int) -> list[tuple[int, int]]:
     return pairs
 
 
+def swapped_observations(td, new: int, old: int) -> tuple:
+    """Step ``new``'s observation as it is, with step ``old``'s ``pixels`` and with step
+    ``old``'s ``proprio`` (the three inputs of a swap)."""
+    obs, before = td[new], td[old]
+    image, proprio = obs.clone(), obs.clone()
+    image["pixels"] = before["pixels"]
+    proprio["proprio"] = before["proprio"]
+    return obs, image, proprio
+
+
 def swap_lines(policy: DenseVLAPolicy, td, swaps: list[str]) -> list[str]:
     """For each ``"NEW:OLD"``: the mean action at step NEW on its own observation, with step
     OLD's ``pixels`` and with step OLD's ``proprio`` (which input the action follows)."""
     lines = ["swap NEW:OLD | action at NEW | with OLD's image | with OLD's proprio"]
     for (new, old), pair in zip(parse_swaps(swaps, td.shape[0]), swaps, strict=True):
-        obs, before = td[new], td[old]
-        image, proprio = obs.clone(), obs.clone()
-        image["pixels"] = before["pixels"]
-        proprio["proprio"] = before["proprio"]
-        cells = [mean_action(policy, x) for x in (obs, image, proprio)]
+        cells = [mean_action(policy, x) for x in swapped_observations(td, new, old)]
         lines.append(f"{pair} | " + " | ".join(np.array2string(c, precision=3) for c in cells))
     return lines
 
