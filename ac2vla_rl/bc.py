@@ -59,6 +59,7 @@ __all__ = [
     "BCOptions",
     "BCResult",
     "END_KEY",
+    "PHASE_KEY",
     "EPISODE_KEYS",
     "check_amp",
     "check_ema_decay",

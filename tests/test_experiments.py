@@ -208,3 +208,30 @@ def test_input_reliance_asks_every_teacher_on_the_same_expert_states(teacher, tm
     short = flags[:3] + ["--seeds", "40001", "--max-steps", "4", "--out", str(out)]
     done = recipe("input_reliance", *short)
     assert json.loads(out.read_text())["skipped_seeds"] == [40001], done.stdout
+
+
+def test_recovery_fit_asks_every_teacher_on_the_stores_recovery_frames(teacher, tmp_path):
+    from ac2vla_rl.demos import DemoStore
+    from tests.test_demos import _fake_episode
+
+    store = DemoStore(tmp_path / "demos", pixels_shape=(3, 32, 32))
+    for value in range(3):
+        ep = _fake_episode(10, pixels=(3, 32, 32), value=value)
+        ep["expert_phase"] = torch.tensor([0, 0, 1, 1, 0, 0, 1, 1, 2, 3])[:, None]
+        store.append(ep, task="Lift")
+    out = tmp_path / "fit.json"
+    flags = ["--demos", str(tmp_path / "demos"), "--teachers", f"a={teacher}", f"b={teacher}"]
+    flags += ["--offsets", "0", "3", "--draws", "1", "--threads", "1", "--out", str(out)]
+    recipe("recovery_fit", *flags)
+    summary = json.loads(out.read_text())
+    # one recovery per episode (descend -> approach at frame 4); +3 is frame 7, same episode
+    assert summary["frames"] == {"recovery+0": 3, "recovery+3": 3, "before": 3, "approach": 3}
+    a, b = summary["teachers"]["a"]["sets"], summary["teachers"]["b"]["sets"]
+    assert a == b and set(a["recovery+0"]) == {"gain", "cos", "teacher_xy", "expert_xy"}
+    # a store without recoveries is refused with the reason
+    flat = DemoStore(tmp_path / "flat", pixels_shape=(3, 32, 32))
+    flat.append(_fake_episode(6, pixels=(3, 32, 32)), task="Lift")
+    done = recipe(
+        "recovery_fit", "--demos", str(tmp_path / "flat"), "--teachers", str(teacher), check=False
+    )
+    assert done.returncode != 0 and "holds no recovery" in done.stderr
