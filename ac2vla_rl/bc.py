@@ -184,9 +184,11 @@ def recovery_age(phase: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
     went back from the previous frame's: to an earlier phase (``DESCEND`` -> ``APPROACH`` when
     the object moved from under the gripper, ``GRASP`` -> ``DESCEND``, ``LOWER`` -> ``MOVE``),
     or to ``RETREAT`` from ``DESCEND`` or ``GRASP``. ``RETREAT`` -> ``APPROACH`` is the way on
-    after a retreat, not a new recovery. Those frames are rare (the disturbance comes once per
-    episode) and are where the teacher has to act on the image; ``BCOptions.recovery_weight``
-    draws the first ``recovery_len`` frames of each more often.
+    after a retreat, not a new recovery. Those frames are rare and are where the teacher has to
+    act on the image; ``BCOptions.recovery_weight`` draws the first ``recovery_len`` frames of
+    each more often. Not every recovery follows a disturbance: the noisy expert also drifts off
+    its target and goes back (129 ``DESCEND`` -> ``APPROACH`` in the 500 standard Lift
+    demonstrations of ``docs/research/teacher.md``).
 
     Args:
         phase: int ``[N]`` expert phases, frames of one episode contiguous and in order.
