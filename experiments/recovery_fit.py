@@ -11,7 +11,9 @@ the expert's, in x and y:
   squared norm (1: as far as the expert, 0: not at all; from the summed dot products, so
   frames with a large expert move weigh more);
 - ``cos``: the mean cosine between the two;
-- ``teacher_xy`` and ``expert_xy``: the mean norms.
+- ``teacher_xy`` and ``expert_xy``: the mean norms;
+- ``beyond_half``: the share of single draws (frame x draw) whose projection on the expert's
+  move goes more than half of it (whether a recovery mode is there but sampled too rarely).
 
 The sets are ``recovery+K`` (the frame K steps after each recovery starts, for each
 ``--offsets`` K; ``recovery+0`` is the first observation that shows the move), ``before`` (the
@@ -101,33 +103,39 @@ def frame_sets(
     return sets
 
 
-def mean_first_actions(policy: DenseVLAPolicy, obs, draws: int) -> torch.Tensor:
-    """The policy's first action per frame ``[N, A]``, averaged over ``draws`` seeded draws."""
+def first_actions(policy: DenseVLAPolicy, obs, draws: int) -> torch.Tensor:
+    """The policy's first action per draw and frame ``[draws, N, A]`` (seeded draws)."""
     acts = []
     for k in range(draws):
         policy.reset_noise(1000 + k)
         with torch.no_grad():
             acts.append(policy(obs.clone())["action"])
-    return torch.stack(acts).mean(0)
+    return torch.stack(acts)
 
 
-def fit_stats(pred: torch.Tensor, expert: torch.Tensor) -> dict[str, float]:
-    """``gain``, ``cos``, ``teacher_xy``, ``expert_xy`` of xy actions ``[N, 2]`` (module doc).
+def fit_stats(draws: torch.Tensor, expert: torch.Tensor) -> dict[str, float]:
+    """``gain``, ``cos``, ``teacher_xy``, ``expert_xy`` of the mean over ``draws`` xy actions
+    ``[D, N, 2]`` against the expert's ``[N, 2]``, and ``beyond_half`` over single draws
+    (module docstring).
 
     Examples:
         >>> import torch
         >>> from recovery_fit import fit_stats
-        >>> fit_stats(torch.tensor([[0.5, 0.0]]), torch.tensor([[1.0, 0.0]]))["gain"]
-        0.5
+        >>> stats = fit_stats(torch.tensor([[[0.9, 0.0]], [[0.1, 0.0]]]), torch.tensor([[1.0, 0.0]]))
+        >>> stats["gain"], stats["beyond_half"]
+        (0.5, 0.5)
     """
+    pred = draws.mean(0)
     dot = (pred * expert).sum(-1)
     sq = (expert * expert).sum(-1)
     cos = torch.nn.functional.cosine_similarity(pred, expert, dim=-1, eps=1e-8)
+    per_draw = (draws * expert).sum(-1) / sq.clamp_min(1e-12)
     return {
         "gain": round(float(dot.sum() / sq.sum().clamp_min(1e-12)), 4),
         "cos": round(float(cos.mean()), 4),
         "teacher_xy": round(float(pred.norm(dim=-1).mean()), 4),
         "expert_xy": round(float(expert.norm(dim=-1).mean()), 4),
+        "beyond_half": round(float((per_draw > 0.5).float().mean()), 4),
     }
 
 
@@ -160,8 +168,8 @@ def main(opts: RecoveryFitOptions) -> dict:
         stats = {}
         for set_name, idx in sets.items():
             obs = frames[idx].select("pixels", "proprio", "task_id").clone()
-            pred = mean_first_actions(policy, obs, opts.draws)
-            stats[set_name] = fit_stats(pred[:, :2], frames[idx]["action"][:, :2].float())
+            acts = first_actions(policy, obs, opts.draws)
+            stats[set_name] = fit_stats(acts[..., :2], frames[idx]["action"][:, :2].float())
         summary["teachers"][name] = {"checkpoint": path, "sets": stats}
         cells = ", ".join(f"{k} gain {v['gain']:.2f} cos {v['cos']:.2f}" for k, v in stats.items())
         print(f"{name}: {cells}", flush=True)

@@ -227,7 +227,13 @@ def test_recovery_fit_asks_every_teacher_on_the_stores_recovery_frames(teacher, 
     # one recovery per episode (descend -> approach at frame 4); +3 is frame 7, same episode
     assert summary["frames"] == {"recovery+0": 3, "recovery+3": 3, "before": 3, "approach": 3}
     a, b = summary["teachers"]["a"]["sets"], summary["teachers"]["b"]["sets"]
-    assert a == b and set(a["recovery+0"]) == {"gain", "cos", "teacher_xy", "expert_xy"}
+    assert a == b and set(a["recovery+0"]) == {
+        "gain",
+        "cos",
+        "teacher_xy",
+        "expert_xy",
+        "beyond_half",
+    }
     # a store without recoveries is refused with the reason
     flat = DemoStore(tmp_path / "flat", pixels_shape=(3, 32, 32))
     flat.append(_fake_episode(6, pixels=(3, 32, 32)), task="Lift")
