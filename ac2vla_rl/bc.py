@@ -178,7 +178,7 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 
 
 def recovery_age(phase: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
-    """Steps since the expert last gave up a grasp in the frame's episode, ``-1`` where it never did.
+    """Steps since the expert last went back a phase in the frame's episode, ``-1`` where it never did.
 
     A *recovery* starts at a frame whose expert phase (:class:`~ac2vla_rl.envs.experts.Phase`)
     went back from the previous frame's: to an earlier phase (``DESCEND`` -> ``APPROACH`` when
