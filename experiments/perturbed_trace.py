@@ -61,14 +61,20 @@ def trace_lines(td, every: int) -> list[str]:
     return lines
 
 
-def mean_action(policy: DenseVLAPolicy, obs, draws: int = 8) -> np.ndarray:
-    """The policy's first action on ``obs``, averaged over ``draws`` seeded noise draws."""
+def first_actions(policy: DenseVLAPolicy, obs, draws: int) -> torch.Tensor:
+    """The policy's first action on ``obs`` (one frame or a batch) per seeded noise draw,
+    stacked along a new first dimension of size ``draws``."""
     acts = []
     for k in range(draws):
         policy.reset_noise(1000 + k)
         with torch.no_grad():
             acts.append(policy(obs.clone())["action"])
-    return torch.stack(acts).mean(0).numpy()
+    return torch.stack(acts)
+
+
+def mean_action(policy: DenseVLAPolicy, obs, draws: int = 8) -> np.ndarray:
+    """The policy's first action on ``obs``, averaged over ``draws`` seeded noise draws."""
+    return first_actions(policy, obs, draws).mean(0).numpy()
 
 
 def parse_swaps(swaps: list[str], steps: int) -> list[tuple[int, int]]:

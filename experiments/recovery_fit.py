@@ -40,6 +40,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
+from perturbed_trace import first_actions  # noqa: E402
 from teacher_tolerance import parse_teachers  # noqa: E402
 
 from ac2vla_rl.bc import PHASE_KEY, recovery_age  # noqa: E402
@@ -101,16 +102,6 @@ def frame_sets(
         : opts.max_recoveries
     ]
     return sets
-
-
-def first_actions(policy: DenseVLAPolicy, obs, draws: int) -> torch.Tensor:
-    """The policy's first action per draw and frame ``[draws, N, A]`` (seeded draws)."""
-    acts = []
-    for k in range(draws):
-        policy.reset_noise(1000 + k)
-        with torch.no_grad():
-            acts.append(policy(obs.clone())["action"])
-    return torch.stack(acts)
 
 
 def fit_stats(draws: torch.Tensor, expert: torch.Tensor) -> dict[str, float]:
