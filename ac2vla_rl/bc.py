@@ -71,6 +71,8 @@ __all__ = [
     "perturb_proprio",
     "random_shift",
     "recovery_age",
+    "recovery_window",
+    "recoveries_last",
     "step_generator",
     "train_bc",
     "weight_average",
@@ -535,6 +537,13 @@ class BCOptions:
     recovery_len: int = _option(
         12, "frames from a recovery's start that --recovery-weight applies to"
     )
+    regularise_recovery: bool = _option(
+        True,
+        "train the first --recovery-len frames of each recovery under --token-drop and "
+        "--layer-drop like every other frame; --no-regularise-recovery gives them every token "
+        "and block (the batch's last rows, as --dense-share's), so that the regularisers do "
+        "not compete with learning the recoveries (needs the expert's phase per frame)",
+    )
     ema_decay: float = _option(
         0.0,
         "exponential moving average of the weights (torch.optim.swa_utils.AveragedModel), "
@@ -658,6 +667,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "proprio_noise",
         "recovery_weight",
         "recovery_len",
+        "regularise_recovery",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -901,6 +911,9 @@ def _train_steps(
     frame_weights = _frame_weights(
         dataset, opts.task_weights, opts.store_weights, opts.recovery_weight, opts.recovery_len
     )
+    in_window = None
+    if not opts.regularise_recovery:
+        in_window = recovery_window(dataset, opts.recovery_len)
     dev_type = torch.device(opts.device).type
 
     bar = None
@@ -918,6 +931,9 @@ def _train_steps(
             idx = torch.randint(0, n, (opts.batch_size,), generator=gen)
         else:
             idx = torch.multinomial(frame_weights, opts.batch_size, replacement=True, generator=gen)
+        dense_rows = 0
+        if in_window is not None:
+            idx, dense_rows = recoveries_last(idx, in_window)
         batch = dataset.get(idx)
         batch["pixels"] = random_shift(batch["pixels"], opts.shift_pixels, gen)
         batch["proprio"] = perturb_proprio(
@@ -943,6 +959,7 @@ def _train_steps(
                 layer_drop_schedule=opts.layer_drop_schedule,
                 token_masks=opts.token_masks,
                 dense_share=opts.dense_share,
+                dense_rows=dense_rows,
                 cells=opts.token_weighting == "cells",
             )
         opt.zero_grad(set_to_none=True)
@@ -1040,6 +1057,45 @@ def check_recovery_weight(weight: float, length: int) -> None:
             "recovery_weight must be a finite weight > 0 (1: off) and recovery_len an integer "
             f">= 1, got recovery_weight={weight!r}, recovery_len={length!r}"
         )
+
+
+def recovery_window(dataset: BCDataset, recovery_len: int) -> torch.Tensor:
+    """Per frame of ``dataset``: True in the first ``recovery_len`` frames of a recovery
+    (:func:`recovery_age` in ``[0, recovery_len)``), the frames ``BCOptions.recovery_weight``
+    draws more often. A ValueError when the frames carry no expert phase.
+
+    Example:
+        >>> import torch
+        >>> from ac2vla_rl.bc import recovery_window
+        >>> class Frames:  # any dataset with a ``recovery`` age per frame
+        ...     recovery = torch.tensor([-1, 0, 1, 2, -1])
+        >>> recovery_window(Frames(), 2).tolist()
+        [False, True, True, False, False]
+    """
+    if dataset.recovery is None:
+        raise ValueError(
+            "the recovery frames need the expert's phase per frame (the demonstration stores of "
+            "train/collect.py record it as expert_phase); this data has none"
+        )
+    age = dataset.recovery
+    return (age >= 0) & (age < recovery_len)
+
+
+def recoveries_last(idx: torch.Tensor, in_window: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """``idx`` (drawn frame indices) reordered so that the frames with ``in_window[idx]``
+    come last, each part in its drawn order, and how many they are: the batch rows that
+    :meth:`~ac2vla_rl.models.DenseVLA.loss` keeps dense as its ``dense_rows``.
+
+    Example:
+        >>> import torch
+        >>> from ac2vla_rl.bc import recoveries_last
+        >>> recoveries_last(torch.tensor([4, 1, 3, 0]), torch.tensor([True, False, False, True, False]))
+        (tensor([4, 1, 3, 0]), 2)
+        >>> recoveries_last(torch.tensor([0, 1, 3, 4]), torch.tensor([True, False, False, True, False]))
+        (tensor([1, 4, 0, 3]), 2)
+    """
+    rec = in_window[idx]
+    return torch.cat([idx[~rec], idx[rec]]), int(rec.sum())
 
 
 def _frame_weights(

@@ -94,3 +94,84 @@ def test_the_weight_changes_which_frames_training_draws(monkeypatch):
     in_window = ((data.recovery >= 0) & (data.recovery < 12))[idx]
     # 12 of 18 frames are in a window at weight 50: about 99% of the draws
     assert in_window.float().mean() > 0.95
+
+
+def test_dense_rows_see_every_token_and_block_and_the_others_stay_regularised(monkeypatch):
+    from _tiny import tiny_vla_config
+    from test_routable_bc import _z_of_loss
+    from test_token_drop import _batch, _inputs
+
+    from ac2vla_rl.models import DenseVLA
+
+    torch.manual_seed(0)
+    vla = DenseVLA(tiny_vla_config()).eval()
+    batch = _batch(4)
+    kw = dict(token_drop=1.0, token_keep=(0.3, 0.5), layer_drop=0.6, layer_drop_schedule="uniform")
+    with torch.no_grad():
+        full = vla.backbone_forward(*_inputs(vla, batch))
+        z = _z_of_loss(vla, batch, monkeypatch, dense_rows=2, **kw)
+        all_dense = _z_of_loss(vla, batch, monkeypatch, dense_rows=4, **kw)
+    torch.testing.assert_close(z[2:], full[2:], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(all_dense, full, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(z[:2], full[:2], atol=1e-4)  # the rest lost tokens and blocks
+
+
+@pytest.mark.parametrize("rows", [-1, 5, 1.5])
+def test_dense_rows_outside_the_batch_are_refused(rows):
+    from _tiny import tiny_vla_config
+    from test_token_drop import _batch
+
+    from ac2vla_rl.models import DenseVLA
+
+    with pytest.raises(ValueError, match=r"dense_rows must be an integer in \[0, 4\]"):
+        DenseVLA(tiny_vla_config()).loss(_batch(4), dense_rows=rows)
+
+
+def test_recoveries_last_moves_the_window_frames_to_the_end_in_their_drawn_order():
+    from ac2vla_rl.bc import recoveries_last, recovery_window
+
+    data = BCDataset.from_source(_phased(), chunk_len=4)  # ages [-1, -1, 0, 1, 2, 3] per episode
+    in_window = recovery_window(data, 2)
+    assert in_window.tolist() == [False, False, True, True, False, False] * 3
+    idx, rows = recoveries_last(torch.tensor([2, 0, 9, 5, 8, 3]), in_window)
+    assert idx.tolist() == [0, 5, 2, 9, 8, 3] and rows == 4
+    with pytest.raises(ValueError, match="expert's phase"):
+        recovery_window(BCDataset.from_source(demos(), chunk_len=4), 2)
+
+
+def test_without_regularising_recoveries_training_keeps_their_rows_dense(monkeypatch):
+    from ac2vla_rl.models import DenseVLA
+
+    seen = []
+    real_get, real_loss = BCDataset.get, DenseVLA.loss
+
+    def get(self, idx):
+        seen.append({"in_window": ((self.recovery >= 0) & (self.recovery < 2))[idx]})
+        return real_get(self, idx)
+
+    def loss(self, batch, *args, **kw):
+        seen[-1]["dense_rows"] = kw["dense_rows"]
+        return real_loss(self, batch, *args, **kw)
+
+    monkeypatch.setattr(BCDataset, "get", get)
+    monkeypatch.setattr(DenseVLA, "loss", loss)
+    data = BCDataset.from_source(_phased(), chunk_len=4)
+    opts = BCOptions(steps=4, batch_size=8, progress=False, token_drop=0.5, layer_drop=0.3)
+    opts.regularise_recovery, opts.recovery_len = False, 2
+    train_bc(CFG, data, opts)
+    assert sum(s["dense_rows"] for s in seen) > 0
+    for s in seen:  # the window's frames, and only they, are the last dense_rows rows
+        rows = s["dense_rows"]
+        expected = [False] * (8 - rows) + [True] * rows
+        assert s["in_window"].tolist() == expected
+    seen.clear()
+    train_bc(CFG, data, BCOptions(steps=2, batch_size=8, progress=False, token_drop=0.5))
+    assert [s["dense_rows"] for s in seen] == [0, 0]  # the default regularises them too
+
+
+def test_the_pretrain_flag_turns_off_regularising_recoveries():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    import pretrain
+
+    assert pretrain.parse_args([]).bc.regularise_recovery is True
+    assert pretrain.parse_args(["--no-regularise-recovery"]).bc.regularise_recovery is False

@@ -547,6 +547,7 @@ class DenseVLA(nn.Module):
         layer_drop_schedule: str = "linear",
         token_masks: str = "random",
         dense_share: float = 0.0,
+        dense_rows: int = 0,
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -577,6 +578,11 @@ class DenseVLA(nn.Module):
         regulariser (every token, every block), so that a fixed share of each batch keeps
         training the dense network the teacher is judged by; the regularised samples' draws
         are the same as without it. ``token_drop + dense_share`` must not exceed 1.
+
+        ``dense_rows`` (off at 0): the last ``dense_rows`` samples see neither regulariser
+        either, whatever ``dense_share`` (behaviour cloning puts the expert's recovery frames
+        there with ``BCOptions.regularise_recovery=False``); the token-dropout share is cut
+        to the samples before them.
         """
         check_token_drop(token_drop, token_keep)
         check_layer_drop(layer_drop)
@@ -586,14 +592,20 @@ class DenseVLA(nn.Module):
                 f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
             )
         b = batch["pixels"].shape[0]
+        if not (isinstance(dense_rows, int) and 0 <= dense_rows <= b):
+            raise ValueError(
+                f"dense_rows must be an integer in [0, {b}] (the batch), got {dense_rows!r}"
+            )
         n_drop = round(token_drop * b)
+        if dense_rows:
+            n_drop = min(n_drop, b - dense_rows)
         layer_mask = None
         if layer_drop > 0:
             layer_mask = stochastic_depth_mask(
                 b, self.config.n_layers, layer_drop, generator, layer_drop_schedule
             )
             layer_mask = layer_mask.to(batch["pixels"].device)
-            n_dense = round(dense_share * b)
+            n_dense = max(round(dense_share * b), dense_rows)
             if n_dense:  # the dense share: every block (its draws made all the same)
                 layer_mask[b - n_dense :] = True
         if not n_drop and layer_mask is None:
