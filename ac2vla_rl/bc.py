@@ -59,6 +59,7 @@ __all__ = [
     "BCOptions",
     "BCResult",
     "END_KEY",
+    "MOVE_KEY",
     "PHASE_KEY",
     "EPISODE_KEYS",
     "check_amp",
@@ -66,6 +67,7 @@ __all__ = [
     "check_proprio_perturbation",
     "check_recovery_weight",
     "chunk_indices",
+    "foreshadowing",
     "grow_vision_mixer",
     "options_from_dict",
     "perturb_proprio",
@@ -82,6 +84,8 @@ __all__ = [
 EPISODE_KEYS: tuple = ("episode", "episode_id", "episode_index", ("collector", "traj_ids"))
 #: episode ends, used when no episode index is stored
 END_KEY = ("next", "done")
+#: the env's displacement flag (True on the step that moved the object; ``--perturb`` stores)
+MOVE_KEY = ("next", "perturbed")
 #: the scripted expert's phase per frame (:class:`~ac2vla_rl.envs.experts.Phase`)
 PHASE_KEY = "expert_phase"
 
@@ -230,6 +234,34 @@ def recovery_age(phase: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
     return torch.where(last % 2 == 1, idx - last // 2, age)
 
 
+def foreshadowing(perturbed: torch.Tensor, chunk_index: torch.Tensor) -> torch.Tensor:
+    """Per frame: True where the frame's action chunk holds actions chosen after the object
+    was displaced, a move the frame's own image cannot show.
+
+    ``perturbed`` ``[N]`` is the env's ``("next", "perturbed")`` flag (True on the step ``k``
+    whose physics ran with the object moved; :mod:`ac2vla_rl.envs.perturbation`), so frame
+    ``k + 1`` is the first to show the move and its action the first to react.
+    ``chunk_index`` is :func:`chunk_indices`' ``[N, H]``. The frames ``k - H + 2 .. k`` of the
+    episode are flagged: their targets turn towards an object that their image shows where it
+    was, which no policy can predict, and ``BCOptions.drop_foreshadowing`` leaves them out.
+
+    Example:
+        >>> import torch
+        >>> from ac2vla_rl.bc import chunk_indices, foreshadowing
+        >>> moved = torch.tensor([0, 0, 0, 1, 0, 0, 0, 0]).bool()  # step 3, one episode
+        >>> foreshadowing(moved, chunk_indices(torch.zeros(8), 3)).int().tolist()
+        [0, 0, 1, 1, 0, 0, 0, 0]
+    """
+    p = perturbed.reshape(-1).long()
+    if chunk_index.shape[0] != p.shape[0]:
+        raise ValueError(f"perturbed holds {p.shape[0]} frames, chunk_index {chunk_index.shape[0]}")
+    # moves at steps t .. last - 1 (last: the chunk's final frame) are seen inside the chunk
+    before = torch.cat([p.new_zeros(1), torch.cumsum(p, 0)])
+    last = chunk_index[:, -1].long()
+    t = torch.arange(p.shape[0])
+    return (before[last] - before[t]) > 0
+
+
 class BCDataset:
     """Frames and their action-chunk targets, indexed by ``get(indices)``.
 
@@ -237,7 +269,8 @@ class BCDataset:
     ``action_chunk``; memory-mapped storage stays memory-mapped) and, when the chunks are not
     stored, the ``[N, H+1]`` action indices from :func:`chunk_indices`. ``recovery`` is each
     frame's :func:`recovery_age` when the frames carry the expert's phase (``-1``: none), else
-    None.
+    None. ``foreshadow`` is each frame's :func:`foreshadowing` flag when the frames carry the
+    env's ``("next", "perturbed")`` (stores collected with ``--perturb``), else None.
 
     Examples:
         >>> import torch
@@ -256,6 +289,7 @@ class BCDataset:
         chunk_index: torch.Tensor | None = None,
         store: torch.Tensor | None = None,
         recovery: torch.Tensor | None = None,
+        foreshadow: torch.Tensor | None = None,
     ):
         missing = [k for k in ("pixels", "proprio", "task_id") if k not in frames.keys()]
         if chunk_index is None and "action_chunk" not in frames.keys():
@@ -273,6 +307,13 @@ class BCDataset:
             )
         #: steps since the frame's recovery started (:func:`recovery_age`), -1: none; or None
         self.recovery = recovery
+        if foreshadow is not None and foreshadow.shape != (frames.shape[0],):
+            raise ValueError(
+                f"foreshadow must hold one flag per frame ({frames.shape[0]}), got "
+                f"{tuple(foreshadow.shape)}"
+            )
+        #: the frame's chunk reacts to a move its image does not show (:func:`foreshadowing`)
+        self.foreshadow = foreshadow
 
     @classmethod
     def from_source(
@@ -316,7 +357,11 @@ class BCDataset:
         recovery = None
         if PHASE_KEY in frames.keys():
             recovery = recovery_age(frames.get(PHASE_KEY), episode)
-        return cls(frames, chunk_indices(episode, chunk_len), recovery=recovery)
+        index = chunk_indices(episode, chunk_len)
+        foreshadow = None
+        if MOVE_KEY in frames.keys(include_nested=True):
+            foreshadow = foreshadowing(frames.get(MOVE_KEY), index)
+        return cls(frames, index, recovery=recovery, foreshadow=foreshadow)
 
     @classmethod
     def concat(cls, datasets: Sequence[BCDataset]) -> BCDataset:
@@ -370,13 +415,23 @@ class BCDataset:
                     for d in datasets
                 ]
             )
+        foreshadow = None
+        if any(d.foreshadow is not None for d in datasets):
+            foreshadow = torch.cat(
+                [
+                    d.foreshadow
+                    if d.foreshadow is not None
+                    else torch.zeros(len(d), dtype=torch.bool)
+                    for d in datasets
+                ]
+            )
         if datasets[0].chunk_index is None:
-            return cls(frames, store=store, recovery=recovery)
+            return cls(frames, store=store, recovery=recovery, foreshadow=foreshadow)
         offsets = torch.cumsum(torch.tensor([0] + [len(d) for d in datasets[:-1]]), 0)
         index = torch.cat(
             [d.chunk_index + int(o) for d, o in zip(datasets, offsets, strict=True)], dim=0
         )
-        return cls(frames, index, store, recovery)
+        return cls(frames, index, store, recovery, foreshadow)
 
     def __len__(self) -> int:
         return self.frames.shape[0]
@@ -537,6 +592,12 @@ class BCOptions:
     recovery_len: int = _option(
         12, "frames from a recovery's start that --recovery-weight applies to"
     )
+    drop_foreshadowing: bool = _option(
+        True,
+        "leave out the frames whose action chunk reacts to an object displacement their image "
+        "does not show yet (ac2vla_rl.bc.foreshadowing; only data that records the env's "
+        "(next, perturbed) flag, as stores collected with --perturb do, has any)",
+    )
     regularise_recovery: bool = _option(
         True,
         "train the first --recovery-len frames of each recovery under --token-drop and "
@@ -668,6 +729,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "recovery_weight",
         "recovery_len",
         "regularise_recovery",
+        "drop_foreshadowing",
     ):
         if name in saved and saved[name] != getattr(opts, name):
             raise ValueError(
@@ -909,7 +971,12 @@ def _train_steps(
     ckpt = opts.checkpoint_path
     model.train()
     frame_weights = _frame_weights(
-        dataset, opts.task_weights, opts.store_weights, opts.recovery_weight, opts.recovery_len
+        dataset,
+        opts.task_weights,
+        opts.store_weights,
+        opts.recovery_weight,
+        opts.recovery_len,
+        drop_foreshadowing=opts.drop_foreshadowing,
     )
     in_window = None
     if not opts.regularise_recovery:
@@ -1104,16 +1171,20 @@ def _frame_weights(
     store_weights: Sequence[float] | None = None,
     recovery_weight: float = 1.0,
     recovery_len: int = 12,
+    *,
+    drop_foreshadowing: bool = False,
 ) -> torch.Tensor | None:
     """Per-frame sampling weights: the frame's task weight times its store's, times
-    ``recovery_weight`` in a recovery's first ``recovery_len`` frames (None: uniform)."""
+    ``recovery_weight`` in a recovery's first ``recovery_len`` frames, 0 on
+    :func:`foreshadowing` frames with ``drop_foreshadowing`` (None: uniform)."""
     recovery = recovery_weight != 1.0
+    drop = drop_foreshadowing and dataset.foreshadow is not None and bool(dataset.foreshadow.any())
     if recovery and dataset.recovery is None:
         raise ValueError(
             "recovery_weight needs the expert's phase per frame (the demonstration stores of "
             "train/collect.py hold it as expert_phase); this data has none"
         )
-    if task_weights is None and store_weights is None and not recovery:
+    if task_weights is None and store_weights is None and not recovery and not drop:
         return None
     per_frame = torch.ones(len(dataset), dtype=torch.double)
     if task_weights is not None:
@@ -1130,6 +1201,8 @@ def _frame_weights(
         age = dataset.recovery
         in_window = (age >= 0) & (age < recovery_len)
         per_frame = torch.where(in_window, per_frame * float(recovery_weight), per_frame)
+    if drop:
+        per_frame = torch.where(dataset.foreshadow, 0.0, per_frame)
     if float(per_frame.sum()) <= 0:
         raise ValueError("task_weights and store_weights give every frame of the data weight 0")
     return per_frame

@@ -74,6 +74,7 @@ __all__ = [
     "FORMAT_VERSION",
     "FRAME_KEYS",
     "METADATA_FILE",
+    "OPTIONAL_FRAME_KEYS",
     "DemoStore",
     "collect_demos",
     "load_demos",
@@ -100,6 +101,10 @@ FRAME_KEYS: tuple = (
     ("next", "terminated"),
     ("next", "truncated"),
 )
+#: Keys stored when the collected episodes carry them, for every episode of the store (the
+#: first episode decides): ``("next", "perturbed")``, the env's displacement flag (collections
+#: with ``--perturb``; behaviour cloning reads it, :func:`ac2vla_rl.bc.foreshadowing`).
+OPTIONAL_FRAME_KEYS: tuple = (("next", "perturbed"),)
 _FORMAT_NAME = "ac2vla_rl.demos"
 _CHUNK = 2048  # frames copied at a time when the storage grows
 
@@ -289,8 +294,18 @@ class DemoStore:
 
     @property
     def frame_keys(self) -> list:
-        """The keys of a stored frame."""
-        return (["pixels"] if self.meta["pixels_shape"] is not None else []) + list(FRAME_KEYS)
+        """The keys of a stored frame (:data:`OPTIONAL_FRAME_KEYS` too where the store has them)."""
+        keys = (["pixels"] if self.meta["pixels_shape"] is not None else []) + list(FRAME_KEYS)
+        return keys + [k for k in OPTIONAL_FRAME_KEYS if _key_name(k) in self.meta["keys"]]
+
+    def _keys_for(self, episode: TensorDictBase) -> list:
+        """The keys to store of ``episode``: :attr:`frame_keys`, and in an empty store also the
+        :data:`OPTIONAL_FRAME_KEYS` the first episode has."""
+        keys = self.frame_keys
+        if self._storage is None:
+            present = episode.keys(include_nested=True)
+            keys = keys + [k for k in OPTIONAL_FRAME_KEYS if k in present and k not in keys]
+        return keys
 
     def task_counts(self) -> dict[str, dict[str, int]]:
         """Per task: committed ``episodes`` and ``frames``, expert ``attempts`` and ``failures``."""
@@ -394,7 +409,9 @@ class DemoStore:
         rows["episode"].fill_(-1)  # marks unwritten rows (partial-tail detection)
         return name, rows
 
-    def _ensure_capacity(self, needed: int, example: TensorDictBase) -> None:
+    def _ensure_capacity(
+        self, needed: int, example: TensorDictBase, keys: Sequence | None = None
+    ) -> None:
         if self._storage is not None and needed <= self.meta["capacity"]:
             return
         capacity = max(int(needed), 2 * int(self.meta["capacity"]))
@@ -409,7 +426,7 @@ class DemoStore:
         self.meta.update(storage_dir=name, capacity=capacity)
         self.meta["keys"] = {
             _key_name(k): {"shape": list(example[0][k].shape), "dtype": str(example[k].dtype)}
-            for k in self.frame_keys
+            for k in (self.frame_keys if keys is None else keys)
         }
         _write_json_atomic(self.path / METADATA_FILE, self.meta)
         self._rows, self._storage = rows, storage
@@ -439,17 +456,16 @@ class DemoStore:
         if episode.ndim != 1 or length == 0:
             raise ValueError(f"an episode is a non-empty [T] tensordict, got {episode.shape}")
         index = self.num_episodes
-        frames = episode.select(
-            *[k for k in self.frame_keys if k not in ("episode", "step")], strict=False
-        )
+        keys = self._keys_for(episode)
+        frames = episode.select(*[k for k in keys if k not in ("episode", "step")], strict=False)
         frames = frames.clone(False)
         frames.set("episode", torch.full((length,), index, dtype=torch.int64))
         frames.set("step", torch.arange(length, dtype=torch.int64))
-        missing = [_key_name(k) for k in self.frame_keys if k not in frames.keys(True)]
+        missing = [_key_name(k) for k in keys if k not in frames.keys(True)]
         if missing:
             raise ValueError(f"the episode lacks the keys {missing}")
         start = self.frames
-        self._ensure_capacity(max(start + length, int(capacity_hint)), frames)
+        self._ensure_capacity(max(start + length, int(capacity_hint)), frames, keys)
         self._storage.set(torch.arange(start, start + length), frames)
         # commit: data first (memmap pages reach the file), then the metadata atomically
         self._storage.dumps(self._storage_path(self.meta["storage_dir"]))
@@ -652,6 +668,8 @@ def _episodes(
 
 def _frames_of(trajectory: TensorDictBase, pixels: bool) -> TensorDictBase:
     keys = [k for k in FRAME_KEYS if k not in ("episode", "step")]
+    present = trajectory.keys(include_nested=True)
+    keys += [k for k in OPTIONAL_FRAME_KEYS if k in present]
     if pixels:
         keys.append("pixels")
     return trajectory.select(*keys)

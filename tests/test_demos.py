@@ -429,3 +429,21 @@ def test_collect_cli_defaults_are_collect_demos_defaults():
     for flag in ("episodes", "image_size", "workers", "seed", "noise", "dry_run", "progress"):
         assert getattr(defaults, flag) == params[names.get(flag, flag)].default, flag
     assert params["tasks"].default is None and defaults.tasks == task_names()  # None: all
+
+
+def test_the_displacement_flag_is_stored_when_the_first_episode_has_it(tmp_path):
+    store = DemoStore(tmp_path / "moved", pixels_shape=(3, 8, 8))
+    ep = _fake_episode(6)
+    ep["next", "perturbed"] = torch.tensor([0, 0, 1, 0, 0, 0]).bool()[:, None]
+    store.append(ep, task="Lift", capacity_hint=4)
+    store.append(ep.clone(), task="Lift")  # grows the storage: the flag is kept
+    assert ("next", "perturbed") in store.frame_keys
+    frames = load_demos(tmp_path / "moved").storage[:12]
+    assert frames["next", "perturbed"].reshape(-1).nonzero().reshape(-1).tolist() == [2, 8]
+    with pytest.raises(ValueError, match=r"lacks the keys \['next.perturbed'\]"):
+        store.append(_fake_episode(3), task="Lift")
+    plain = DemoStore(tmp_path / "plain", pixels_shape=(3, 8, 8))
+    plain.append(_fake_episode(3), task="Lift")
+    plain.append(ep, task="Lift")  # a store without the flag ignores it
+    assert ("next", "perturbed") not in plain.frame_keys
+    assert ("next", "perturbed") not in load_demos(tmp_path / "plain").storage[:9].keys(True)

@@ -175,3 +175,60 @@ def test_the_pretrain_flag_turns_off_regularising_recoveries():
 
     assert pretrain.parse_args([]).bc.regularise_recovery is True
     assert pretrain.parse_args(["--no-regularise-recovery"]).bc.regularise_recovery is False
+
+
+def test_foreshadowing_flags_the_frames_whose_chunk_reacts_to_an_unseen_move():
+    from ac2vla_rl.bc import chunk_indices, foreshadowing
+
+    # episode 0: 6 frames, moved on step 3; episode 1: moved on its first step (frame 6)
+    moved = torch.tensor([0, 0, 0, 1, 0, 0, 1, 0, 0]).bool()
+    index = chunk_indices(torch.tensor([0] * 6 + [1] * 3), 3)
+    assert foreshadowing(moved, index).int().tolist() == [0, 0, 1, 1, 0, 0, 1, 0, 0]
+    # a move on an episode's last step is seen by no frame of it, nor of the next episode
+    last = torch.tensor([0, 0, 1, 0, 0]).bool()
+    assert not foreshadowing(last, chunk_indices(torch.tensor([0, 0, 0, 1, 1]), 3)).any()
+
+
+def _moved_demos():
+    rb = demos(3, 6, phase=[A, D, A, D, G, L])
+    td = rb.storage[: len(rb)]
+    td["next", "perturbed"] = torch.tensor([0, 0, 1, 0, 0, 0] * 3).bool()[:, None]
+    return td
+
+
+def test_training_leaves_out_the_foreshadowing_frames_unless_told_not_to(monkeypatch):
+    drawn = []
+    real = BCDataset.get
+
+    def spy(self, idx):
+        drawn.append(idx.clone())
+        return real(self, idx)
+
+    monkeypatch.setattr(BCDataset, "get", spy)
+    data = BCDataset.from_source(_moved_demos(), chunk_len=4)
+    assert data.foreshadow.int().tolist() == [1, 1, 1, 0, 0, 0] * 3
+    train_bc(CFG, data, BCOptions(steps=3, batch_size=64, progress=False))
+    assert not data.foreshadow[torch.cat(drawn)].any()
+    drawn.clear()
+    opts = BCOptions(steps=3, batch_size=64, progress=False, drop_foreshadowing=False)
+    train_bc(CFG, data, opts)
+    assert data.foreshadow[torch.cat(drawn)].float().mean() > 0.3  # half the frames, drawn
+
+
+def test_concat_keeps_the_flags_and_stores_without_them_have_none():
+    flagged = BCDataset.from_source(_moved_demos(), chunk_len=4)
+    plain = BCDataset.from_source(demos(2, 6), chunk_len=4)
+    assert plain.foreshadow is None
+    both = BCDataset.concat([plain, flagged])
+    assert both.foreshadow.int().tolist() == [0] * 12 + [1, 1, 1, 0, 0, 0] * 3
+    assert _frame_weights(plain, None, None, drop_foreshadowing=True) is None  # nothing to drop
+    w = _frame_weights(both, None, None, drop_foreshadowing=True)
+    assert w.tolist() == [1.0] * 12 + [0, 0, 0, 1, 1, 1] * 3
+
+
+def test_the_pretrain_flag_keeps_the_foreshadowing_frames():
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    import pretrain
+
+    assert pretrain.parse_args([]).bc.drop_foreshadowing is True
+    assert pretrain.parse_args(["--no-drop-foreshadowing"]).bc.drop_foreshadowing is False
