@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from _tiny import tiny_vla_config
+from tensordict import TensorDict
 
 from ac2vla_rl.models import DenseVLA
 from ac2vla_rl.policy import DenseVLAPolicy, RoutedVLAPolicy
@@ -241,3 +242,42 @@ def test_recovery_fit_asks_every_teacher_on_the_stores_recovery_frames(teacher, 
         "recovery_fit", "--demos", str(tmp_path / "flat"), "--teachers", str(teacher), check=False
     )
     assert done.returncode != 0 and "holds no recovery" in done.stderr
+
+
+def test_split_at_moves_finds_the_cube_jump_and_keeps_the_frames_after_it(tmp_path):
+    sys.path.insert(0, str(REPO / "experiments"))
+    import split_at_moves
+
+    from ac2vla_rl.demos import DemoStore, load_demos
+
+    def episode(length: int, move: int | None):
+        pixels = torch.zeros(length, 3, 84, 84, dtype=torch.uint8)
+        for t in range(length):
+            x = 20 + (30 if move is not None and t > move else 0)
+            pixels[t, 0, 40:44, x : x + 4] = 200  # a red cube, moved after step `move`
+        done = torch.zeros(length, 1, dtype=torch.bool)
+        done[-1] = True
+        return TensorDict(
+            {
+                "pixels": pixels,
+                "proprio": torch.zeros(length, 9),
+                "action": torch.zeros(length, 7),
+                "task_id": torch.zeros(length, 1, dtype=torch.int64),
+                "expert_phase": torch.zeros(length, 1, dtype=torch.int64),
+                ("next", "reward"): torch.zeros(length, 1),
+                ("next", "success"): done.clone(),
+                ("next", "done"): done.clone(),
+                ("next", "terminated"): done.clone(),
+                ("next", "truncated"): torch.zeros(length, 1, dtype=torch.bool),
+            },
+            [length],
+        )
+
+    src = DemoStore(tmp_path / "src", pixels_shape=(3, 84, 84))
+    src.append(episode(30, 12), task="Lift")
+    src.append(episode(20, None), task="Lift")  # no move: kept whole
+    summary = split_at_moves.main(["--src", str(tmp_path / "src"), "--out", str(tmp_path / "o")])
+    assert summary["with_move"] == 1 and summary["frames"] == (30 - 13) + 20
+    assert summary["move_step_min"] == summary["move_step_max"] == 12
+    out = load_demos(tmp_path / "o").storage[:37]
+    assert out["episode"][:17].eq(0).all() and out["step"][:17].tolist() == list(range(17))
