@@ -41,6 +41,7 @@ __all__ = [
     "check_layer_drop",
     "content_token_mask",
     "check_token_drop",
+    "regularised_rows",
     "random_token_mask",
     "registered_instructions",
     "stochastic_depth_mask",
@@ -84,6 +85,30 @@ def check_dense_share(dense_share: float, token_drop: float = 0.0) -> None:
             f"token_drop {token_drop} + dense_share {dense_share} exceeds the batch (1.0): the "
             "token-dropped samples and the dense ones must not overlap"
         )
+
+
+def regularised_rows(
+    batch: int, token_drop: float, dense_share: float = 0.0, dense_rows: int = 0
+) -> tuple[int, int]:
+    """How :meth:`DenseVLA.loss` splits a batch of ``batch`` samples: ``(n_drop, n_dense)``,
+    the first ``n_drop`` on a subset of their tokens, the last ``n_dense`` on every token and
+    block (``dense_share`` of the batch, or the ``dense_rows`` given, whichever is more; the
+    token-dropout rows stop before ``dense_rows``).
+
+    Example:
+        >>> from ac2vla_rl.models.vla import regularised_rows
+        >>> regularised_rows(8, 0.5), regularised_rows(8, 0.5, dense_rows=6)
+        ((4, 0), (2, 6))
+    """
+    check_dense_share(dense_share, token_drop)
+    if not (isinstance(dense_rows, int) and 0 <= dense_rows <= batch):
+        raise ValueError(
+            f"dense_rows must be an integer in [0, {batch}] (the batch), got {dense_rows!r}"
+        )
+    n_drop = round(token_drop * batch)
+    if dense_rows:
+        n_drop = min(n_drop, batch - dense_rows)
+    return n_drop, max(round(dense_share * batch), dense_rows)
 
 
 def check_layer_drop(layer_drop: float) -> None:
@@ -586,26 +611,18 @@ class DenseVLA(nn.Module):
         """
         check_token_drop(token_drop, token_keep)
         check_layer_drop(layer_drop)
-        check_dense_share(dense_share, token_drop)
         if token_keep_draw not in TOKEN_KEEP_DRAWS:
             raise ValueError(
                 f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
             )
         b = batch["pixels"].shape[0]
-        if not (isinstance(dense_rows, int) and 0 <= dense_rows <= b):
-            raise ValueError(
-                f"dense_rows must be an integer in [0, {b}] (the batch), got {dense_rows!r}"
-            )
-        n_drop = round(token_drop * b)
-        if dense_rows:
-            n_drop = min(n_drop, b - dense_rows)
+        n_drop, n_dense = regularised_rows(b, token_drop, dense_share, dense_rows)
         layer_mask = None
         if layer_drop > 0:
             layer_mask = stochastic_depth_mask(
                 b, self.config.n_layers, layer_drop, generator, layer_drop_schedule
             )
             layer_mask = layer_mask.to(batch["pixels"].device)
-            n_dense = max(round(dense_share * b), dense_rows)
             if n_dense:  # the dense share: every block (its draws made all the same)
                 layer_mask[b - n_dense :] = True
         if not n_drop and layer_mask is None:
