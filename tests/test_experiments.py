@@ -281,3 +281,20 @@ def test_split_at_moves_finds_the_cube_jump_and_keeps_the_frames_after_it(tmp_pa
     assert summary["move_step_min"] == summary["move_step_max"] == 12
     out = load_demos(tmp_path / "o").storage[:37]
     assert out["episode"][:17].eq(0).all() and out["step"][:17].tolist() == list(range(17))
+
+
+def test_bc_history_writes_the_trainer_checkpoints_history_and_curve(tmp_path):
+    from _bc_data import CFG, demos
+
+    from ac2vla_rl.bc import BCOptions, train_bc
+
+    ckpt = tmp_path / "train.pt"
+    opts = BCOptions(steps=4, batch_size=4, log_every=1, checkpoint_path=str(ckpt), progress=False)
+    result = train_bc(CFG, demos(), opts)
+    recipe(
+        "bc_history", "--name", "t", "--train-checkpoint", str(ckpt), "--out", str(tmp_path / "o")
+    )
+    record = json.loads((tmp_path / "o" / "history.json").read_text())
+    assert [h["step"] for h in record["history"]] == [h["step"] for h in result.history]
+    assert record["metadata"]["trained_steps"] == 4
+    assert (tmp_path / "o" / "loss.png").stat().st_size > 0
