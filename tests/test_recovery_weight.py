@@ -79,7 +79,8 @@ def test_bad_recovery_options_are_refused_before_training(weight, length):
         train_bc(CFG, BCDataset.from_source(_phased(), chunk_len=4), opts)
 
 
-def test_the_weight_changes_which_frames_training_draws(monkeypatch):
+def _record_draws(monkeypatch) -> list:
+    """Patches ``BCDataset.get`` to append every index batch training draws to the returned list."""
     drawn = []
     real = BCDataset.get
 
@@ -88,6 +89,11 @@ def test_the_weight_changes_which_frames_training_draws(monkeypatch):
         return real(self, idx)
 
     monkeypatch.setattr(BCDataset, "get", spy)
+    return drawn
+
+
+def test_the_weight_changes_which_frames_training_draws(monkeypatch):
+    drawn = _record_draws(monkeypatch)
     data = BCDataset.from_source(_phased(), chunk_len=4)
     train_bc(CFG, data, BCOptions(steps=3, batch_size=64, progress=False, recovery_weight=50.0))
     idx = torch.cat(drawn)
@@ -197,14 +203,7 @@ def _moved_demos():
 
 
 def test_training_leaves_out_the_foreshadowing_frames_unless_told_not_to(monkeypatch):
-    drawn = []
-    real = BCDataset.get
-
-    def spy(self, idx):
-        drawn.append(idx.clone())
-        return real(self, idx)
-
-    monkeypatch.setattr(BCDataset, "get", spy)
+    drawn = _record_draws(monkeypatch)
     data = BCDataset.from_source(_moved_demos(), chunk_len=4)
     assert data.foreshadow.int().tolist() == [1, 1, 1, 0, 0, 0] * 3
     train_bc(CFG, data, BCOptions(steps=3, batch_size=64, progress=False))
