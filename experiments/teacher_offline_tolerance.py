@@ -53,7 +53,47 @@ class OfflineToleranceOptions:
     frames: int = field(default=128, metadata={"help": "frames sampled from the store"})
     keep: float = field(default=0.4, metadata={"help": "kept share of vision tokens"})
     seed: int = field(default=123, metadata={"help": "seed of the frame sample and the masks"})
+    task: str = field(
+        default="", metadata={"help": "sample only this task's frames, e.g. PickPlaceCan (all)"}
+    )
+    by_phase: bool = field(
+        default=False,
+        metadata={
+            "help": "figures per expert phase (APPROACH, GRASP, ...): --frames frames of each "
+            "phase the store holds at least 8 frames of, under the teacher's name"
+        },
+    )
     out: str = field(default="", metadata={"help": "JSON file for the figures (none: print)"})
+
+
+def task_frames(data: BCDataset, task: str) -> torch.Tensor:
+    """Indices of ``data``'s frames of ``task`` (a registered task name; "" for every frame)."""
+    if not task:
+        return torch.arange(len(data))
+    from ac2vla_rl.envs.tasks import TASKS
+
+    if task not in TASKS:
+        raise ValueError(f"--task {task!r} is not a registered task; known: {sorted(TASKS)}")
+    ids = data.frames.get("task_id").reshape(-1)
+    pool = (ids == TASKS[task].task_id).nonzero()[:, 0]
+    if not len(pool):
+        raise ValueError(f"the store holds no {task} frames")
+    return pool
+
+
+def phase_groups(data: BCDataset, pool: torch.Tensor, min_frames: int = 8) -> dict:
+    """``pool``'s frames by expert phase name (``expert_phase``), the phases with at least
+    ``min_frames`` frames, in phase order."""
+    from ac2vla_rl.envs.experts import PHASE_KEY, Phase
+
+    if PHASE_KEY not in data.frames.keys():
+        raise ValueError(f"--by-phase needs the store's {PHASE_KEY!r} (train/collect.py writes it)")
+    phases = data.frames.get(PHASE_KEY).reshape(-1)[pool]
+    return {
+        Phase(int(p)).name: pool[phases == p]
+        for p in phases.unique().tolist()
+        if int((phases == p).sum()) >= min_frames
+    }
 
 
 def untrained_router_mask(model, batch, keep: float) -> torch.Tensor:
@@ -138,15 +178,23 @@ def main(argv: list[str] | None = None) -> dict:
     chunk_len = next(iter(models.values())).config.chunk_len
     data = BCDataset.from_source(load_demos(opts.demos), chunk_len=chunk_len)
     gen = torch.Generator().manual_seed(opts.seed)
-    batch = data.get(torch.randint(0, len(data), (opts.frames,), generator=gen))
+    pool = task_frames(data, opts.task)
+    groups = phase_groups(data, pool) if opts.by_phase else {"all": pool}
+    batches = {
+        group: data.get(idx[torch.randint(0, len(idx), (opts.frames,), generator=gen)])
+        for group, idx in groups.items()
+    }
     results = {}
     for name, model in models.items():
         with torch.no_grad():
-            results[name] = tolerance(model, batch, opts.keep, opts.seed)
+            figures = {g: tolerance(model, b, opts.keep, opts.seed) for g, b in batches.items()}
+        results[name] = figures if opts.by_phase else figures["all"]
         print(name, json.dumps(results[name]), flush=True)
     if opts.out:
         Path(opts.out).parent.mkdir(parents=True, exist_ok=True)
         meta = {"demos": opts.demos, "frames": opts.frames, "keep": opts.keep, "seed": opts.seed}
+        meta["task"] = opts.task or "all"
+        meta["by_phase"] = opts.by_phase
         Path(opts.out).write_text(json.dumps({"options": meta, "teachers": results}, indent=2))
     return results
 

@@ -163,6 +163,27 @@ def test_offline_tolerance_sees_no_change_when_every_token_is_kept():
     assert full["z_change_layers"] > 1e-3  # a third of the blocks skipped
 
 
+def test_offline_tolerance_samples_only_the_named_tasks_frames():
+    sys.path.insert(0, str(REPO / "experiments"))
+    sys.path.insert(0, str(REPO / "tests"))
+    import teacher_offline_tolerance as offline
+    from _bc_data import demos
+
+    from ac2vla_rl.bc import BCDataset
+
+    data = BCDataset.from_source(demos(4, 5), chunk_len=2)  # episode e is task e % 4
+    ids = data.frames.get("task_id").reshape(-1)
+    pool = offline.task_frames(data, "PickPlaceCan")
+    assert len(pool) == 5 and (ids[pool] == 2).all()
+    assert len(offline.task_frames(data, "")) == len(data)
+    with pytest.raises(ValueError, match="not a registered task"):
+        offline.task_frames(data, "Pour")
+    phased = BCDataset.from_source(demos(4, 10, phase=[0] * 8 + [2] * 2), chunk_len=2)
+    groups = offline.phase_groups(phased, torch.arange(len(phased)))
+    assert list(groups) == ["APPROACH", "GRASP"] and len(groups["GRASP"]) == 8
+    assert list(offline.phase_groups(phased, torch.arange(10))) == ["APPROACH"]  # 2 GRASP frames
+
+
 def test_perturbed_trace_refuses_a_bad_swap_before_running_the_episode(tmp_path):
     # a missing teacher would fail later: the bad pair must be what is reported
     done = recipe(
