@@ -49,6 +49,7 @@ from ac2vla_rl.models.vla import (
     TOKEN_MASK_KINDS,
     DenseVLA,
     check_dense_share,
+    check_feature_match,
     check_layer_drop,
     check_token_drop,
 )
@@ -562,6 +563,12 @@ class BCOptions:
         "share of each batch (its last samples) that sees neither --token-drop nor --layer-drop, "
         "so the dense network keeps a fixed share of the gradient (0: off, the first recipes)",
     )
+    feature_match: float = _option(
+        0.0,
+        "weight of the self-distillation term of --token-drop's and --layer-drop's samples: the "
+        "squared distance of their cognition feature from the same samples' dense one "
+        "(detached), relative to its norm (0: off, the first recipes)",
+    )
     task_weights: list[float] | None = _option(
         None,
         "sampling weight of each task id's frames, indexed by task id, e.g. 2 1 1 1 draws task "
@@ -723,6 +730,7 @@ def _check_options(saved: dict[str, Any], opts: BCOptions, path: str) -> None:
         "layer_drop_schedule",
         "token_masks",
         "dense_share",
+        "feature_match",
         "ema_decay",
         "proprio_drop",
         "proprio_noise",
@@ -952,6 +960,7 @@ def _train_steps(
     check_token_drop(opts.token_drop, opts.token_keep)
     check_layer_drop(opts.layer_drop)
     check_dense_share(opts.dense_share, opts.token_drop)
+    check_feature_match(opts.feature_match)
     check_ema_decay(opts.ema_decay)
     check_proprio_perturbation(opts.proprio_drop, opts.proprio_noise)
     check_recovery_weight(opts.recovery_weight, opts.recovery_len)
@@ -1028,6 +1037,7 @@ def _train_steps(
                 dense_share=opts.dense_share,
                 dense_rows=dense_rows,
                 cells=opts.token_weighting == "cells",
+                feature_match=opts.feature_match,
             )
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -206,3 +206,60 @@ def loss_arguments_seen(monkeypatch, opts: BCOptions, name: str) -> list:
     monkeypatch.setattr(DenseVLA, "loss", spy)
     train_bc(CFG, demos(), opts)
     return seen
+
+
+def test_feature_match_adds_the_distance_of_the_regularised_features_from_the_dense_ones():
+    torch.manual_seed(0)
+    vla = DenseVLA(SMALL).eval()
+    batch = _batch(4)
+    kw = dict(token_drop=0.5, token_keep=(0.4, 0.4), layer_drop=0.5, layer_drop_schedule="uniform")
+    with torch.no_grad():
+        plain = vla.loss(batch, torch.Generator().manual_seed(1), **kw)
+        matched = vla.loss(batch, torch.Generator().manual_seed(1), feature_match=2.0, **kw)
+        dense = vla.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+        seen = {}
+        real_head_loss = vla.head.loss
+
+        def capture(z, target, **k):
+            seen["z"] = z
+            return real_head_loss(z, target, **k)
+
+        vla.head.loss = capture
+        vla.loss(batch, torch.Generator().manual_seed(1), **kw)
+    expected = (seen["z"] - dense).pow(2).sum() / dense.pow(2).sum()
+    assert float(expected) > 1e-4  # the regularised features moved
+    torch.testing.assert_close(matched - plain, 2.0 * expected, rtol=1e-4, atol=1e-7)
+
+
+def test_feature_match_without_a_regulariser_runs_no_dense_pass_and_adds_nothing(monkeypatch):
+    torch.manual_seed(0)
+    vla = DenseVLA(SMALL)
+    plain = vla.loss(_batch(), torch.Generator().manual_seed(3))
+    calls = []
+    real = DenseVLA.forward_z
+    monkeypatch.setattr(DenseVLA, "forward_z", lambda self, *a: calls.append(1) or real(self, *a))
+    matched = vla.loss(_batch(), torch.Generator().manual_seed(3), feature_match=1.0)
+    assert torch.equal(plain, matched) and len(calls) == 1  # the plain pass only
+
+
+def test_feature_match_gradients_pull_the_regularised_pass_towards_the_dense_one():
+    torch.manual_seed(0)
+    vla = DenseVLA(SMALL)
+    batch = _batch(8)
+    kw = dict(layer_drop=0.5, layer_drop_schedule="uniform", token_drop=0.5)
+    vla.zero_grad()
+    vla.loss(batch, torch.Generator().manual_seed(0), feature_match=1.0, **kw).backward()
+    with_term = [p.grad.clone() for p in vla.backbone.parameters() if p.grad is not None]
+    vla.zero_grad()
+    vla.loss(batch, torch.Generator().manual_seed(0), **kw).backward()
+    without = [p.grad for p in vla.backbone.parameters() if p.grad is not None]
+    assert any(not torch.allclose(a, b) for a, b in zip(with_term, without, strict=True))
+
+
+def test_train_bc_passes_feature_match_and_refuses_a_negative_weight(monkeypatch):
+    opts = BCOptions(steps=1, progress=False, layer_drop=0.2, feature_match=0.5)
+    assert loss_arguments_seen(monkeypatch, opts, "feature_match") == [0.5]
+    with pytest.raises(ValueError, match="feature_match must be a finite weight >= 0"):
+        train_bc(CFG, demos(), BCOptions(steps=1, progress=False, feature_match=-1.0))
+    assert pretrain.parse_args(["--feature-match", "1"]).bc.feature_match == 1.0
+    assert pretrain.parse_args([]).bc.feature_match == 0.0

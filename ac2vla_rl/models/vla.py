@@ -17,6 +17,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -38,6 +39,8 @@ __all__ = [
     "TOKEN_KEEP_DRAWS",
     "DenseVLA",
     "check_dense_share",
+    "check_feature_match",
+    "feature_match_loss",
     "check_layer_drop",
     "content_token_mask",
     "check_token_drop",
@@ -68,6 +71,34 @@ def check_token_drop(token_drop: float, token_keep: Sequence[float]) -> None:
         raise ValueError(
             f"token_keep must be two shares (low, high) with 0 < low <= high <= 1, got {keep}"
         )
+
+
+def check_feature_match(feature_match: float) -> None:
+    """Raise ``ValueError`` unless ``feature_match`` is a finite weight ``>= 0``.
+
+    Examples:
+        >>> from ac2vla_rl.models.vla import check_feature_match
+        >>> check_feature_match(1.0)
+    """
+    if not (math.isfinite(feature_match) and feature_match >= 0.0):
+        raise ValueError(f"feature_match must be a finite weight >= 0, got {feature_match}")
+
+
+def feature_match_loss(z: torch.Tensor, z_dense: torch.Tensor) -> torch.Tensor:
+    """Self-distillation of a regularised pass onto the dense one: the squared distance of the
+    cognition features ``z`` ``[B, d]`` (tokens or blocks dropped) from the same samples' dense
+    ``z_dense`` (detached: the target moves with the network, as in-place distillation's
+    does), relative to the dense features' squared norm, ``sum |z - z_d|^2 / sum |z_d|^2``.
+
+    Examples:
+        >>> import torch
+        >>> from ac2vla_rl.models.vla import feature_match_loss
+        >>> z_d = torch.tensor([[3.0, 4.0]])
+        >>> float(feature_match_loss(torch.tensor([[3.0, 3.0]]), z_d))
+        0.04
+    """
+    z_dense = z_dense.detach()
+    return (z - z_dense).pow(2).sum() / z_dense.pow(2).sum().clamp_min(1e-12)
 
 
 def check_dense_share(dense_share: float, token_drop: float = 0.0) -> None:
@@ -573,6 +604,7 @@ class DenseVLA(nn.Module):
         token_masks: str = "random",
         dense_share: float = 0.0,
         dense_rows: int = 0,
+        feature_match: float = 0.0,
     ) -> torch.Tensor:
         """Diffusion ``eps``-MSE on ``batch["action_chunk"]`` ``[B, H+1, A]``.
 
@@ -608,8 +640,15 @@ class DenseVLA(nn.Module):
         either, whatever ``dense_share`` (behaviour cloning puts the expert's recovery frames
         there with ``BCOptions.regularise_recovery=False``); the token-dropout share is cut
         to the samples before them.
+
+        ``feature_match`` (off at 0): with a regulariser on, adds ``feature_match`` times
+        :func:`feature_match_loss`, the distance of the regularised cognition features from the
+        same samples' dense ones (one more dense pass, without gradient), so that a pruned or
+        shallower pass learns to give the dense pass's feature and not only the expert's chunk;
+        nothing is added (and no pass run) when no regulariser is on.
         """
         check_token_drop(token_drop, token_keep)
+        check_feature_match(feature_match)
         check_layer_drop(layer_drop)
         if token_keep_draw not in TOKEN_KEEP_DRAWS:
             raise ValueError(
@@ -636,7 +675,12 @@ class DenseVLA(nn.Module):
             z = self._regularised_z(batch, n_drop, draw, layer_mask, generator)
         target = batch["action_chunk"].to(z.dtype)
         reps = self.config.head_repeats if repeats is None else repeats
-        return self.head.loss(z, target, generator=generator, repeats=reps)
+        loss = self.head.loss(z, target, generator=generator, repeats=reps)
+        if feature_match > 0 and (n_drop or layer_mask is not None):
+            with torch.no_grad():
+                z_dense = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+            loss = loss + feature_match * feature_match_loss(z, z_dense)
+        return loss
 
     def _regularised_z(
         self,
