@@ -94,7 +94,7 @@ def feature_match_loss(z: torch.Tensor, z_dense: torch.Tensor) -> torch.Tensor:
         >>> import torch
         >>> from ac2vla_rl.models.vla import feature_match_loss
         >>> z_d = torch.tensor([[3.0, 4.0]])
-        >>> float(feature_match_loss(torch.tensor([[3.0, 3.0]]), z_d))
+        >>> round(float(feature_match_loss(torch.tensor([[3.0, 3.0]]), z_d)), 6)
         0.04
     """
     z_dense = z_dense.detach()
