@@ -101,6 +101,23 @@ def feature_match_loss(z: torch.Tensor, z_dense: torch.Tensor) -> torch.Tensor:
     return (z - z_dense).pow(2).sum() / z_dense.pow(2).sum().clamp_min(1e-12)
 
 
+def _check_loss_options(
+    token_drop: float,
+    token_keep: Sequence[float],
+    token_keep_draw: str,
+    layer_drop: float,
+    feature_match: float,
+) -> None:
+    """:meth:`DenseVLA.loss`'s checks of its regulariser options (``ValueError``)."""
+    check_token_drop(token_drop, token_keep)
+    check_feature_match(feature_match)
+    check_layer_drop(layer_drop)
+    if token_keep_draw not in TOKEN_KEEP_DRAWS:
+        raise ValueError(
+            f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
+        )
+
+
 def check_dense_share(dense_share: float, token_drop: float = 0.0) -> None:
     """Raise ``ValueError`` unless ``dense_share`` is in [0, 1] and, with ``token_drop``, does
     not exceed the batch (the token-dropped samples come first, the dense share last).
@@ -642,28 +659,13 @@ class DenseVLA(nn.Module):
         to the samples before them.
 
         ``feature_match`` (off at 0): with a regulariser on, adds ``feature_match`` times
-        :func:`feature_match_loss`, the distance of the regularised cognition features from the
-        same samples' dense ones (one more dense pass, without gradient), so that a pruned or
-        shallower pass learns to give the dense pass's feature and not only the expert's chunk;
-        nothing is added (and no pass run) when no regulariser is on.
+        :func:`feature_match_loss` against one more dense pass without gradient (none is run
+        without a regulariser), so that a pruned pass learns to give the dense feature.
         """
-        check_token_drop(token_drop, token_keep)
-        check_feature_match(feature_match)
-        check_layer_drop(layer_drop)
-        if token_keep_draw not in TOKEN_KEEP_DRAWS:
-            raise ValueError(
-                f"token_keep_draw must be one of {TOKEN_KEEP_DRAWS}, got {token_keep_draw!r}"
-            )
+        _check_loss_options(token_drop, token_keep, token_keep_draw, layer_drop, feature_match)
         b = batch["pixels"].shape[0]
         n_drop, n_dense = regularised_rows(b, token_drop, dense_share, dense_rows)
-        layer_mask = None
-        if layer_drop > 0:
-            layer_mask = stochastic_depth_mask(
-                b, self.config.n_layers, layer_drop, generator, layer_drop_schedule
-            )
-            layer_mask = layer_mask.to(batch["pixels"].device)
-            if n_dense:  # the dense share: every block (its draws made all the same)
-                layer_mask[b - n_dense :] = True
+        layer_mask = self._layer_mask(batch, layer_drop, layer_drop_schedule, n_dense, generator)
         if not n_drop and layer_mask is None:
             z = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
         else:
@@ -677,10 +679,34 @@ class DenseVLA(nn.Module):
         reps = self.config.head_repeats if repeats is None else repeats
         loss = self.head.loss(z, target, generator=generator, repeats=reps)
         if feature_match > 0 and (n_drop or layer_mask is not None):
-            with torch.no_grad():
-                z_dense = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
-            loss = loss + feature_match * feature_match_loss(z, z_dense)
+            loss = loss + feature_match * self._feature_match_term(batch, z)
         return loss
+
+    def _layer_mask(
+        self,
+        batch: Mapping[str, Any],
+        layer_drop: float,
+        schedule: str,
+        n_dense: int,
+        generator: torch.Generator | None,
+    ) -> torch.Tensor | None:
+        """:meth:`loss`'s stochastic-depth keep mask ``[B, L]`` (None when ``layer_drop`` is
+        0); the last ``n_dense`` samples run every block (their draws made all the same)."""
+        if layer_drop <= 0:
+            return None
+        b = batch["pixels"].shape[0]
+        mask = stochastic_depth_mask(b, self.config.n_layers, layer_drop, generator, schedule)
+        mask = mask.to(batch["pixels"].device)
+        if n_dense:
+            mask[b - n_dense :] = True
+        return mask
+
+    def _feature_match_term(self, batch: Mapping[str, Any], z: torch.Tensor) -> torch.Tensor:
+        """:func:`feature_match_loss` of the regularised features ``z`` against one dense pass
+        of the same samples, run without gradient."""
+        with torch.no_grad():
+            z_dense = self.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
+        return feature_match_loss(z, z_dense)
 
     def _regularised_z(
         self,
