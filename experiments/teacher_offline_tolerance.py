@@ -70,12 +70,13 @@ def task_frames(data: BCDataset, task: str) -> torch.Tensor:
     """Indices of ``data``'s frames of ``task`` (a registered task name; "" for every frame)."""
     if not task:
         return torch.arange(len(data))
-    from ac2vla_rl.envs.tasks import TASKS
+    from ac2vla_rl.envs.tasks import get_task
 
-    if task not in TASKS:
-        raise ValueError(f"--task {task!r} is not a registered task; known: {sorted(TASKS)}")
-    ids = data.frames.get("task_id").reshape(-1)
-    pool = (ids == TASKS[task].task_id).nonzero()[:, 0]
+    try:
+        task_id = get_task(task).task_id
+    except KeyError as err:
+        raise ValueError(f"--task {task!r} is not a registered task: {err}") from None
+    pool = (data.frames.get("task_id").reshape(-1) == task_id).nonzero()[:, 0]
     if not len(pool):
         raise ValueError(f"the store holds no {task} frames")
     return pool

@@ -208,25 +208,19 @@ def loss_arguments_seen(monkeypatch, opts: BCOptions, name: str) -> list:
     return seen
 
 
-def test_feature_match_adds_the_distance_of_the_regularised_features_from_the_dense_ones():
+def test_feature_match_adds_the_distance_of_the_regularised_features_from_the_dense_ones(
+    monkeypatch,
+):
     torch.manual_seed(0)
     vla = DenseVLA(SMALL).eval()
     batch = _batch(4)
     kw = dict(token_drop=0.5, token_keep=(0.4, 0.4), layer_drop=0.5, layer_drop_schedule="uniform")
     with torch.no_grad():
-        plain = vla.loss(batch, torch.Generator().manual_seed(1), **kw)
-        matched = vla.loss(batch, torch.Generator().manual_seed(1), feature_match=2.0, **kw)
+        plain = vla.loss(batch, torch.Generator().manual_seed(0), **kw)
+        matched = vla.loss(batch, torch.Generator().manual_seed(0), feature_match=2.0, **kw)
         dense = vla.forward_z(batch["pixels"], batch["proprio"], batch["task_id"])
-        seen = {}
-        real_head_loss = vla.head.loss
-
-        def capture(z, target, **k):
-            seen["z"] = z
-            return real_head_loss(z, target, **k)
-
-        vla.head.loss = capture
-        vla.loss(batch, torch.Generator().manual_seed(1), **kw)
-    expected = (seen["z"] - dense).pow(2).sum() / dense.pow(2).sum()
+        z = _z_of_loss(vla, batch, monkeypatch, **kw)  # the same draws (seed 0)
+    expected = (z - dense).pow(2).sum() / dense.pow(2).sum()
     assert float(expected) > 1e-4  # the regularised features moved
     torch.testing.assert_close(matched - plain, 2.0 * expected, rtol=1e-4, atol=1e-7)
 
@@ -242,7 +236,7 @@ def test_feature_match_without_a_regulariser_runs_no_dense_pass_and_adds_nothing
     assert torch.equal(plain, matched) and len(calls) == 1  # the plain pass only
 
 
-def test_feature_match_gradients_pull_the_regularised_pass_towards_the_dense_one():
+def test_feature_match_changes_the_backbone_gradients():
     torch.manual_seed(0)
     vla = DenseVLA(SMALL)
     batch = _batch(8)
